@@ -232,3 +232,96 @@ def _trajectory_check(design: Design, embedding, trajectory, box, tol) -> dict[s
         jbox = np.stack([lo.ravel(), hi.ravel()], axis=1)
         out["jacobian_outside_box"] = outside_box(flat, jbox)[0]
     return out
+
+
+#: A certificate of infeasibility counts when its margin c0 exceeds this fraction of its scale
+#: (the sum of the magnitudes of the terms that make up c0), and, without a gain bound (free R),
+#: when the coefficient of R it leaves is at most this fraction of its parts.
+INFEASIBILITY_TOL = 1e-6
+
+
+def check_infeasibility(data, cert) -> dict[str, Any]:
+    """Re-check a dual certificate of infeasibility (``design.infeasibility``) in numpy.
+
+    data: the reduced vertex LMI (``infeasibility.LMIData``); cert: its multipliers Z (V, s, s)
+    and a (J+1, p). Z is projected on the PSD cone and normalized to sum tr Z_v = 1; every other
+    multiplier is derived from Z (and a) by matching the Lagrangian's coefficients of P, M and R,
+    so the Lagrangian is the constant c0 for every (P, M, R) by construction. The certificate
+    is verified when Z >= 0, the derived multipliers of P >= p I and M >= m I are >= 0, the gain
+    multipliers are PSD (built as rank-one completions) and c0 > 0 by more than
+    ``INFEASIBILITY_TOL`` of its scale: then no (P, M, R, mu) satisfies the LMI.
+    Returns a report: verified, margin (c0), relative_margin, min_eig_Y, min_zeta,
+    free_gain_residual (no gain bound only), reason.
+    """
+    F, W, C = (np.asarray(a, dtype=float) for a in (data.F, data.W, data.C))
+    V, n, _ = F.shape
+    p, J1 = C.shape[0], W.shape[1]
+    m = 0 if data.G is None else np.asarray(data.G).shape[2]
+    Z = np.asarray(cert.Z, dtype=float)
+    if Z.shape != (V, n + m, n + m) or not np.all(np.isfinite(Z)):
+        return {"verified": False, "reason": f"multipliers Z: expected finite {(V, n + m, n + m)}, "
+                f"got {Z.shape}"}
+    w, U = np.linalg.eigh(0.5 * (Z + np.swapaxes(Z, 1, 2)))
+    Z = (U * np.clip(w, 0.0, None)[:, None, :]) @ np.swapaxes(U, 1, 2)
+    total = float(np.trace(Z, axis1=1, axis2=2).sum())
+    if not total > 0:
+        return {"verified": False, "reason": "multipliers Z are zero after the PSD projection"}
+    Z = Z / total
+    Z11 = Z[:, :n, :n]
+    S_P = F @ Z11 + Z11 @ np.swapaxes(F, 1, 2) + data.sigma * Z11
+    zeta = np.zeros(0)
+    if m:
+        G, gamma = np.asarray(data.G, dtype=float), np.asarray(data.gamma, dtype=float)
+        Z12 = Z[:, :n, n:]
+        S_P = S_P + G @ np.swapaxes(Z12, 1, 2) + Z12 @ np.swapaxes(G, 1, 2)
+        zeta = (np.einsum("in,vnk,ik->i", gamma, Z11, gamma)
+                - np.einsum("vii->i", Z[:, n:, n:]))
+    S_P = S_P.sum(axis=0)
+    X = -2.0 * np.einsum("vj,vnk,pk->jnp", W, Z11, C)  # coefficient of R_j: (J+1, n, p)
+    Y, cost, report = S_P, 0.0, {}
+    K = data.gain_bound
+    if K is None:
+        parts = 2.0 * np.einsum("vj,vnk,pk->jnp", np.abs(W), np.abs(Z11), np.abs(C))
+        residual = float(np.abs(X).max() / max(parts.max(), 1e-300))
+        report["free_gain_residual"] = residual
+    elif data.gain_norm == "column":
+        a = np.asarray(cert.a, dtype=float)
+        if a.shape != (J1, p):
+            return {"verified": False, "reason": f"multipliers a: expected {(J1, p)}, "
+                    f"got {a.shape}"}
+        for j in range(J1):
+            for c in range(p):
+                h = X[j, :, c] / 2.0
+                nh = float(np.linalg.norm(h))
+                aj = a[j, c] if a[j, c] > 0 else nh / K
+                if nh > 0:
+                    Y = Y - np.outer(h, h) / aj  # [[a, h'], [h, h h'/a]] is PSD
+                    cost += K**2 * data.p_min * aj
+    else:
+        cost = sum(2.0 * K * data.p_min * float(np.linalg.svd(X[j] / 2.0, compute_uv=False).sum())
+                   for j in range(J1))  # [[(H'H)^1/2, H'], [H, (HH')^1/2]] is PSD
+    Y = 0.5 * (Y + Y.T)
+    min_eig_Y = float(np.linalg.eigvalsh(Y)[0])
+    min_zeta = float(zeta.min()) if m else None
+    c0 = data.p_min * float(np.trace(Y)) + data.m_min * float(zeta.sum()) - cost
+    scale = (data.p_min * float(np.abs(np.linalg.eigvalsh(S_P)).sum())
+             + data.m_min * float(np.abs(zeta).sum()) + cost)
+    rel = c0 / max(scale, 1e-300)
+    report.update(margin=c0, relative_margin=rel, min_eig_Y=min_eig_Y, min_zeta=min_zeta,
+                  n_points=int(V), tolerance=INFEASIBILITY_TOL)
+    if min_eig_Y < 0:
+        reason = f"the multiplier of P >= p I is not PSD (lambda_min {min_eig_Y:.3g})"
+    elif m and min_zeta < 0:
+        reason = f"a multiplier of M >= m I is negative ({min_zeta:.3g})"
+    elif K is None and report["free_gain_residual"] > INFEASIBILITY_TOL:
+        reason = (f"the coefficient of the free gains R is not zero (relative "
+                  f"{report['free_gain_residual']:.3g})")
+    elif not rel > INFEASIBILITY_TOL:
+        reason = f"margin c0 = {c0:.3g} (relative {rel:.3g}) is not positive"
+    else:
+        reason = (f"dual certificate checked in numpy over {V} points: Lagrangian = c0 = "
+                  f"{c0:.3g} > 0 (relative {rel:.2g}) for every P, M, R, mu")
+        report.update(verified=True, reason=reason)
+        return report
+    report.update(verified=False, reason=reason)
+    return report

@@ -41,6 +41,7 @@ import cvxpy as cp
 import numpy as np
 
 from jaxobs._validation import JaxobsError, check_positive, check_shape
+from jaxobs.design.infeasibility import LMIData, prove_infeasible
 from jaxobs.design.io import Design
 from jaxobs.design.polytope import (
     bounds_dict,
@@ -63,14 +64,20 @@ OK_STATUSES = ("optimal", "optimal_inaccurate")
 
 
 class InfeasibleDesign(JaxobsError):
-    """The LMI has no solution the solver could return (infeasible, unbounded or failed).
+    """The LMI has no solution the solver could return.
 
-    Attributes: method, status, hint (what to loosen), seconds (time spent).
+    ``status`` is "infeasible" only with a checked certificate of infeasibility (``evidence``,
+    the report of ``certificate.check_infeasibility``); otherwise "solver_error (...)" says what
+    the solver returned and why no certificate was found.
+    Attributes: method, status, hint (what to loosen), seconds (time spent), evidence.
     """
 
-    def __init__(self, method: str, status: str, hint: str, seconds: float = float("nan")):
+    def __init__(self, method: str, status: str, hint: str, seconds: float = float("nan"),
+                 evidence: dict | None = None):
         self.method, self.status, self.hint, self.seconds = method, status, hint, seconds
-        super().__init__(f"{method}: no observer: solver status {status!r}; {hint}")
+        self.evidence = evidence
+        why = f" ({evidence['reason']})" if evidence and evidence.get("verified") else ""
+        super().__init__(f"{method}: no observer: solver status {status!r}{why}; {hint}")
 
 
 class LMISolution(NamedTuple):
@@ -252,10 +259,11 @@ def solve_vertex_lmi(
     Args: F (V, n, n), W (V, J+1), C (p, n), E (n, q), D (p, q), G (V, n, m), gamma (m, n).
     gain_bound K with gain_norm "column" (r' P^-1 r <= K^2 p_min per column of R_j) or
     "spectral" (||R_j||_2 <= K p_min); either gives |L_j entries| <= K since P >= p_min I.
-    When Clarabel stops with a numerical error or an inaccurate infeasibility verdict and
-    ``fallback`` is set, mu is found by a bisection of feasibility problems instead (status
-    "bisection", details in ``fallback``).
-    Raises ``InfeasibleDesign`` when no solution comes back.
+    When Clarabel returns no solution, a certificate of infeasibility is searched and checked
+    (``infeasibility``); without one, and with ``fallback`` set, mu is found by a bisection of
+    feasibility problems instead (status "bisection", details in ``fallback``).
+    Raises ``InfeasibleDesign`` when no solution comes back: status "infeasible" with a checked
+    certificate (``evidence``), else "solver_error (...)" saying why.
     """
     t0 = time.perf_counter()
     args = (F, W, C, E, D, sigma, G, gamma, gain_bound, gain_norm, p_min, m_min)
@@ -267,14 +275,24 @@ def solve_vertex_lmi(
         P, M, R, mu = _values(model, float(model.mu.value))
         return LMISolution(status, P, M, R, mu, t1 - t0, time.perf_counter() - t1,
                            int(stats.num_iters or 0) if stats is not None else 0)
-    if status in ("solver_error", "infeasible_inaccurate") and fallback:
+    hint = _hint(sigma, gain_bound)
+    evidence = prove_infeasible(LMIData(F, W, C, G, gamma, sigma, gain_bound, gain_norm, p_min,
+                                        m_min), solver_options)
+    evidence["solver_status"] = status
+    if evidence["verified"]:
+        raise InfeasibleDesign(method, "infeasible", hint, time.perf_counter() - t0, evidence)
+    if status in ("solver_error", "infeasible_inaccurate", "infeasible") and fallback:
         best, info = _bisect_mu(args, solver_options)
         if best is not None:
             info["first_status"] = status
             return LMISolution("bisection", *best, t1 - t0, time.perf_counter() - t1,
                                0, info)
-        status = "solver_error (bisection found no feasible mu)"
-    raise InfeasibleDesign(method, status, _hint(sigma, gain_bound), time.perf_counter() - t0)
+        status = (f"solver_error (solver status {status!r}, bisection found no feasible mu, "
+                  f"no infeasibility certificate: {evidence['reason']})")
+    else:
+        status = f"solver_error (solver status {status!r}, no infeasibility certificate: " \
+                 f"{evidence['reason']})"
+    raise InfeasibleDesign(method, status, hint, time.perf_counter() - t0, evidence)
 
 
 def _hint(sigma: float, gain_bound: float | None) -> str:
@@ -462,6 +480,8 @@ class TradeoffPoint(NamedTuple):
     max_gain: float
     solve_seconds: float
     design: Design | None
+    #: For an infeasible point: the certificate check's report (``InfeasibleDesign.evidence``).
+    evidence: dict | None = None
 
 
 def gain_tradeoff(
@@ -490,7 +510,7 @@ def gain_tradeoff(
             d = design_fn(embedding, theta_bounds, gamma, gain_bound=k, **kwargs)
         except InfeasibleDesign as exc:
             out.append(TradeoffPoint(k, exc.status, False, False, float("nan"), float("nan"),
-                                     time.perf_counter() - t0, None))
+                                     time.perf_counter() - t0, None, exc.evidence))
             continue
         out.append(TradeoffPoint(k, d.status, True, d.verified, d.mu, d.max_gain,
                                  d.solve_seconds, d))

@@ -142,6 +142,8 @@ def tradeoff_rows(points: Sequence[TradeoffPoint]) -> list[dict[str, Any]]:
         if pt.design is not None:
             row["l2_gain_bound"] = pt.design.synthesis.get("l2_gain_bound")
             row["cancellation_residual"] = pt.design.synthesis.get("cancellation_residual")
+        if pt.evidence is not None:
+            row["evidence"] = pt.evidence
         out.append(row)
     return out
 
@@ -155,8 +157,14 @@ def tradeoff_markdown(rows: Sequence[dict[str, Any]]) -> str:
         kb = "none (P >= I)" if r["gain_bound"] is None else f"{r['gain_bound']:g}"
         lines.append("| " + " | ".join([
             kb, r["status"], _fmt(r["mu"]), _fmt(r["sqrt_mu"]), _fmt(r["max_gain"]),
-            _fmt(r.get("l2_gain_bound")), _fmt(r["solve_seconds"], 2), _fmt(r["verified"]),
+            _fmt(r.get("l2_gain_bound")), _fmt(r["solve_seconds"], 2),
+            "infeasibility proven" if (r.get("evidence") or {}).get("verified")
+            else _fmt(r["verified"]),
         ]) + " |")
+    notes = [f"- K = {r['gain_bound']:g}: {r['status']}: {r['evidence']['reason']}"
+             for r in rows if not r["feasible"] and r.get("evidence") and r["gain_bound"]]
+    if notes:
+        lines += ["", "Infeasible points (evidence of the checked dual certificate):", *notes]
     return "\n".join(lines) + "\n"
 
 
