@@ -81,6 +81,21 @@ def test_parametrizations_round_trip_and_give_spd_matrices():
     assert np.all(np.asarray(c) > 0)
 
 
+def test_progress_line_user_optimizer_and_non_finite_stop(capsys):
+    import optax
+
+    def ll(p, d):
+        return -p["a"] ** 2 + jnp.log(p["a"])  # SGD with step 1 from a = 1 jumps to a = 0
+
+    out = fit(ll, {"a": jnp.array(1.0)}, None, optimizer=optax.sgd(1.0), print_every=1)
+    assert not out.converged and out.reason == "non-finite loss at iteration 1"
+    assert out.iterations == 1 and float(out.params["a"]) == 1.0  # the last finite iterate
+    printed = capsys.readouterr().out
+    assert "fit: iteration 0  loss 1" in printed and "stopped after 1 iterations" in printed
+    assert fit(ll, {"a": jnp.array(1.0)}, None, max_iter=2).reason  # silent by default
+    assert capsys.readouterr().out == ""
+
+
 def test_bad_kinds_and_initial_values_name_the_key():
     ll = lambda p, d: -jnp.sum(p["a"] ** 2)  # noqa: E731
     with pytest.raises(JaxobsError, match=r"kinds\['a'\]: expected one of"):
