@@ -86,17 +86,25 @@ def extended_rts(filtered_means, filtered_covs, transition: Callable, Q, inputs=
                  jacobian: Callable | None = None, jitter: float = 0.0) -> Smoothed:
     """Extended RTS smoother: the transition linearized at each filtered mean.
 
-    jacobian(x, u) -> (n, n) defaults to `jax.jacfwd(transition)`; jitter as in
-    `rts_from_predictions`.
+    jacobian: a function (x, u) -> (n, n), default `jax.jacfwd(transition)`, or the filter's
+    Jacobians F_k at the filtered means, (N, n, n); jitter as in `rts_from_predictions`.
     """
-    F = jax.jacfwd(transition) if jacobian is None else jacobian
+    n_steps, n = jnp.shape(filtered_means)[0] - 1, jnp.shape(filtered_means)[-1]
+    if jacobian is None or callable(jacobian):
+        F = jax.jacfwd(transition) if jacobian is None else jacobian
+        Fs = None
+    elif jnp.shape(jacobian) == (n_steps, n, n):
+        F, Fs = None, jnp.asarray(jacobian)
+    else:
+        raise JaxobsError(f"jacobian: expected a function or shape ({n_steps}, {n}, {n}), "
+                          f"got {jnp.shape(jacobian)}")
     Qs = _process_noise(Q, filtered_means)
 
-    def predict(mk, Pk, u, Qk):
-        Fk = F(mk, u)
+    def predict(mk, Pk, u, Qk, Fk):
+        Fk = F(mk, u) if Fk is None else Fk
         return transition(mk, u), Fk @ Pk @ Fk.T + Qk, Pk @ Fk.T
 
-    return _smooth(predict, filtered_means, filtered_covs, Qs, inputs, jitter)
+    return _smooth(predict, filtered_means, filtered_covs, Qs, inputs, jitter, Fs)
 
 
 def unscented_rts(filtered_means, filtered_covs, transition: Callable, Q, inputs=None, *,
@@ -110,7 +118,7 @@ def unscented_rts(filtered_means, filtered_covs, transition: Callable, Q, inputs
     wm, wc, spread = sigma_weights(n, sigma)
     Qs = _process_noise(Q, filtered_means)
 
-    def predict(mk, Pk, u, Qk):
+    def predict(mk, Pk, u, Qk, _):
         L = jnp.linalg.cholesky(Pk)
         X = jnp.concatenate([mk[None], mk + spread * L.T, mk - spread * L.T])
         Y = jax.vmap(lambda x: transition(x, u))(X)
@@ -131,13 +139,14 @@ def sigma_weights(n: int, sigma: SigmaParams = SigmaParams()):
     return wm, wc, jnp.sqrt(n + lam)
 
 
-def _smooth(predict: Callable, filtered_means, filtered_covs, Qs, inputs, jitter) -> Smoothed:
+def _smooth(predict: Callable, filtered_means, filtered_covs, Qs, inputs, jitter,
+            extra=None) -> Smoothed:
     m, P = jnp.asarray(filtered_means), jnp.asarray(filtered_covs)
     _check_filtered(m, P)
     if inputs is not None and jnp.shape(inputs)[0] != m.shape[0] - 1:
         raise JaxobsError(f"inputs: expected {m.shape[0] - 1} rows (one per transition), "
                           f"got shape {jnp.shape(inputs)}")
-    m_pred, P_pred, C = jax.vmap(predict)(m[:-1], P[:-1], inputs, Qs)
+    m_pred, P_pred, C = jax.vmap(predict)(m[:-1], P[:-1], inputs, Qs, extra)
     return rts_from_predictions(m, P, m_pred, P_pred, C, jitter=jitter)
 
 

@@ -108,24 +108,28 @@ def test_linear_gaussian_equals_exact_rts_also_under_vmap():
     Pf = jnp.array([r[1] for r in refs])
     Qs = jnp.array([c[2] for c in cases])
     us = jnp.array([c[7] for c in cases])
-    ext = jax.jit(jax.vmap(lambda m, P, Q, u: extended_rts(m, P, f, Q, u)))(mf, Pf, Qs, us)
-    uns = jax.jit(jax.vmap(lambda m, P, Q, u: unscented_rts(m, P, f, Q, u)))(mf, Pf, Qs, us)
+    FA = np.broadcast_to(A, (us.shape[1], 3, 3))
+
+    def all_forms(m, P, Q, u):
+        """EKS, UKS, EKS with given Jacobians, and the bare recursion on the predictions."""
+        low = rts_from_predictions(m, P, m[:-1] @ A.T + u @ B.T, A @ P[:-1] @ A.T + Q,
+                                   P[:-1] @ A.T)
+        return (extended_rts(m, P, f, Q, u), unscented_rts(m, P, f, Q, u),
+                extended_rts(m, P, f, Q, u, jacobian=FA), low)
+
+    outs = jax.jit(jax.vmap(all_forms))(mf, Pf, Qs, us)  # one compile, batched over 3 cases
     for i, (_, _, sm, sP) in enumerate(refs):
-        for out in (ext, uns):
+        for out in outs:
             np.testing.assert_allclose(out.means[i], sm, rtol=0, atol=1e-10)
             np.testing.assert_allclose(out.covariances[i], sP, rtol=0, atol=1e-10)
-    # the low-level recursion fed with the filter's own predictions gives the same
-    A_, m0, P0 = cases[0][0], refs[0][0], refs[0][1]
-    m_pred = m0[:-1] @ A_.T + cases[0][7] @ B.T
-    P_pred = np.einsum("ij,kjl,ml->kim", A_, P0[:-1], A_) + cases[0][2]
-    low = rts_from_predictions(m0, P0, m_pred, P_pred, P0[:-1] @ A_.T)
-    np.testing.assert_allclose(low.means, refs[0][2], rtol=0, atol=1e-10)
 
 
 def test_shape_errors_name_the_argument():
     m, P = jnp.zeros((5, 2)), jnp.broadcast_to(jnp.eye(2), (5, 2, 2))
     with pytest.raises(JaxobsError, match=r"Q: expected shape \(2, 2\) or \(4, 2, 2\)"):
         extended_rts(m, P, pendulum, jnp.eye(3))
+    with pytest.raises(JaxobsError, match=r"jacobian: expected a function or shape \(4, 2, 2\)"):
+        extended_rts(m, P, pendulum, jnp.eye(2), jacobian=jnp.eye(2))
     with pytest.raises(JaxobsError, match="filtered_covs"):
         extended_rts(m, P[:, :1], pendulum, jnp.eye(2))
     with pytest.raises(JaxobsError, match="inputs: expected 4 rows"):
