@@ -22,7 +22,8 @@ def pendulum_data(seed=0):
     x, ys = np.array([np.pi / 2, 0.0]), []
     for _ in range(STEPS):
         ys.append([np.sin(x[0]) + R_STD * rng.standard_normal()])
-        x = np.asarray(pendulum(x)) + rng.multivariate_normal(np.zeros(2), Q_PEND)
+        x = np.array([x[0] + x[1] * DT, x[1] - G * np.sin(x[0]) * DT]) + rng.multivariate_normal(
+            np.zeros(2), Q_PEND)
     return jnp.array(ys)
 
 
@@ -40,26 +41,26 @@ def test_extended_rts_equals_dynamax_on_pendulum(dynamax_pendulum):
     nl, params, ys = dynamax_pendulum
     filt = nl.extended_kalman_filter(params, ys)
     ref = nl.extended_kalman_smoother(params, ys, filtered_posterior=filt)
-    # dynamax's psd_solve adds 1e-9 to the diagonal of P_{k+1|k} (entries ~1e-4 here)
-    smooth = jax.jit(extended_rts, static_argnums=2, static_argnames="jitter")
-    out = smooth(filt.filtered_means, filt.filtered_covariances, pendulum,
-                 params.dynamics_covariance, jitter=1e-9)
-    np.testing.assert_allclose(out.means, ref.smoothed_means, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(out.covariances, ref.smoothed_covariances, rtol=0, atol=1e-8)
-    assert float(jnp.max(jnp.abs(out.means - filt.filtered_means))) > 1e-3  # it did smooth
-    exact = smooth(filt.filtered_means, filt.filtered_covariances, pendulum,
-                   params.dynamics_covariance)
-    assert float(jnp.max(jnp.abs(exact.means - ref.smoothed_means))) < 1e-6
+    # dynamax's psd_solve adds 1e-9 to the diagonal of P_{k+1|k} (entries ~1e-4 here): with
+    # that jitter the recursions agree to rounding; the exact one (jitter 0) differs by ~1e-7
+    smooth = jax.jit(jax.vmap(lambda jitter: extended_rts(
+        filt.filtered_means, filt.filtered_covariances, pendulum, params.dynamics_covariance,
+        jitter=jitter)))
+    both = smooth(jnp.array([1e-9, 0.0]))
+    np.testing.assert_allclose(both.means[0], ref.smoothed_means, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(both.covariances[0], ref.smoothed_covariances, rtol=0, atol=1e-8)
+    assert float(jnp.max(jnp.abs(both.means[0] - filt.filtered_means))) > 1e-3  # it smoothed
+    assert float(jnp.max(jnp.abs(both.means[1] - ref.smoothed_means))) < 1e-6
 
 
 def test_unscented_rts_equals_dynamax_on_pendulum(dynamax_pendulum):
     nl, params, ys = dynamax_pendulum
     hyper = nl.UKFHyperParams()  # alpha sqrt(3), beta 2, kappa 1
     ref = nl.unscented_kalman_smoother(params, ys, hyper)
-    out = unscented_rts(ref.filtered_means, ref.filtered_covariances, pendulum,
-                        params.dynamics_covariance,
-                        sigma=SigmaParams(float(hyper.alpha), hyper.beta, hyper.kappa),
-                        jitter=1e-9)  # dynamax's psd_solve boost
+    sigma = SigmaParams(float(hyper.alpha), hyper.beta, hyper.kappa)
+    out = jax.jit(lambda m, P: unscented_rts(m, P, pendulum, params.dynamics_covariance,
+                                             sigma=sigma, jitter=1e-9))(  # dynamax's boost
+        ref.filtered_means, ref.filtered_covariances)
     np.testing.assert_allclose(out.means, ref.smoothed_means, rtol=0, atol=1e-8)
     np.testing.assert_allclose(out.covariances, ref.smoothed_covariances, rtol=0, atol=1e-8)
 
