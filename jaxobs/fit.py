@@ -144,4 +144,10 @@ def _check_initial(params, kinds):
         elif kind == "positive" and not np.all(np.asarray(leaf) > 0):
             raise JaxobsError(f"{name}: expected positive values, got {np.asarray(leaf)!r}")
 
-    jax.tree_util.tree_map_with_path(one, kinds, params)
+    try:
+        jax.tree_util.tree_map_with_path(one, kinds, params)
+    except ValueError as err:  # structures differ (JaxobsError is a ValueError: re-raise it)
+        if isinstance(err, JaxobsError):
+            raise
+        want, got = jax.tree.structure(params), jax.tree.structure(kinds)
+        raise JaxobsError(f"kinds: expected one kind per parameter of {want}, got {got}") from None

@@ -102,6 +102,8 @@ def test_bad_kinds_and_initial_values_name_the_key():
         fit(ll, {"a": jnp.ones(2)}, None, kinds={"a": "spd"})
     with pytest.raises(JaxobsError, match=r"params\['a'\]: expected a positive definite"):
         fit(ll, {"a": -jnp.eye(2)}, None, kinds={"a": "covariance"})
+    with pytest.raises(JaxobsError, match="kinds: expected one kind per parameter"):
+        fit(ll, {"a": jnp.ones(2), "b": jnp.ones(1)}, None, kinds={"a": "free"})
     with pytest.raises(JaxobsError, match="patience: expected a positive integer, got 0"):
         fit(ll, {"a": jnp.ones(2)}, None, patience=0)
     out = fit(ll, {"a": jnp.ones(2)}, None, max_iter=3)
