@@ -133,6 +133,8 @@ def sigma_weights(n: int, sigma: SigmaParams = SigmaParams()):
     """Mean weights Wm (2n+1,), covariance weights Wc (2n+1,) and the spread sqrt(n + lambda)."""
     alpha, beta, kappa = sigma
     lam = alpha**2 * (n + kappa) - n
+    if isinstance(lam, int | float) and not n + lam > 0:
+        raise JaxobsError(f"sigma: expected alpha^2 (n + kappa) > 0 (n={n}), got {tuple(sigma)}")
     rest = jnp.full(2 * n, 0.5 / (n + lam))
     wm = jnp.concatenate([jnp.array([lam / (n + lam)]), rest])
     wc = wm.at[0].add(1.0 - alpha**2 + beta)

@@ -131,6 +131,8 @@ def test_shape_errors_name_the_argument():
         extended_rts(m, P, pendulum, jnp.eye(3))
     with pytest.raises(JaxobsError, match=r"jacobian: expected a function or shape \(4, 2, 2\)"):
         extended_rts(m, P, pendulum, jnp.eye(2), jacobian=jnp.eye(2))
+    with pytest.raises(JaxobsError, match=r"sigma: expected alpha\^2 \(n \+ kappa\) > 0"):
+        unscented_rts(m, P, pendulum, jnp.eye(2), sigma=SigmaParams(1.0, 2.0, -2.0))
     with pytest.raises(JaxobsError, match="filtered_covs"):
         extended_rts(m, P[:, :1], pendulum, jnp.eye(2))
     with pytest.raises(JaxobsError, match="inputs: expected 4 rows"):
