@@ -1,11 +1,15 @@
 """Design an observer by LMI (Theorem 1, DMVT or quasi-LPV), a gain sweep, or Table 1.
 
-    jaxobs design --method nlpv [--sigma S] [--gain-bound K] [--bounds FILE] --out design.json
+    jaxobs design --method nlpv [--sigma S] [--gain-bound K] [--bounds FILE]
+                  [--noise-maps {separate,shared}] --out design.json
     jaxobs design --sweep [K1,K2,...] [--out sweep.json]
     jaxobs design --table1 [--out table1.md]
 
 Defaults: the paper's printed theta bounds, Gamma from the nominal trajectory's state range
 (``jaxobs.design.defaults``); ``--bounds`` takes a ``jaxobs bounds`` JSON file instead.
+``--noise-maps`` (default separate, the truth `jaxobs montecarlo` simulates by default; shared
+for --table1, the paper's Table 1) sets E, D of the LMI and the certificate's check trajectory;
+the design file records it and a run on other noise maps refuses the design.
 """
 
 from __future__ import annotations
@@ -35,6 +39,9 @@ def add_arguments(p):
     p.add_argument("--bounds", default=None, metavar="FILE",
                    help="bounds JSON as `jaxobs bounds` writes: all theta names, and "
                         "optionally x1..x4 (state box for Gamma) and rho1..rho10")
+    p.add_argument("--noise-maps", default=None, choices=("separate", "shared"),
+                   help="noise model the design is solved for: separate process and "
+                        "measurement noise (default) or one shared scalar (default of --table1)")
     p.add_argument("--out", default=None,
                    help="design JSON (or the markdown of --table1, the JSON of --sweep)")
     p.add_argument("--table1", action="store_true",
@@ -78,11 +85,12 @@ def _inputs(args):
 
     if args.check_seeds < 1:
         raise JaxobsError(f"--check-seeds: expected at least 1, got {args.check_seeds}")
+    maps = args.noise_maps or ("shared" if args.table1 else "separate")
     if args.bounds is None:
-        return arm_design_inputs(check_seeds=args.check_seeds)
+        return arm_design_inputs(check_seeds=args.check_seeds, noise_maps=maps)
     bounds = read_bounds_file(args.bounds)
     return arm_design_inputs(bounds, bounds_source=f"--bounds file {args.bounds!r}",
-                             check_seeds=args.check_seeds)
+                             check_seeds=args.check_seeds, noise_maps=maps)
 
 
 def _design(args, inputs, gain_bound, **extra):
@@ -90,13 +98,19 @@ def _design(args, inputs, gain_bound, **extra):
     from jaxobs.design.nlpv_lmi import design_nlpv
 
     common = dict(sigma=args.sigma, gain_bound=gain_bound, gain_norm=args.gain_norm,
-                  trajectory=inputs.check_states, n_random=args.n_random,
+                  trajectory=inputs.check_trajectory, n_random=args.n_random,
                   synthesis={"bounds_sources": inputs.sources,
                              "state_bounds": inputs.state_bounds}, **extra)
+    if args.method in ("nlpv", "dmvt"):  # checked as run: theta(y) clipped into the box
+        from jaxobs.study.montecarlo import clip_scheduling
+
+        emb = clip_scheduling(inputs.embedding, [inputs.theta_bounds[n]
+                                                 for n in inputs.embedding.theta_names])
+        common["synthesis"]["scheduling"] = "theta(y) clipped into theta_bounds"
     if args.method == "nlpv":
-        return design_nlpv(inputs.embedding, inputs.theta_bounds, inputs.gamma, **common)
+        return design_nlpv(emb, inputs.theta_bounds, inputs.gamma, **common)
     if args.method == "dmvt":
-        return design_dmvt(inputs.embedding, inputs.theta_bounds, inputs.jacobian, **common)
+        return design_dmvt(emb, inputs.theta_bounds, inputs.jacobian, **common)
     common["synthesis"]["rho_bounds"] = inputs.rho_bounds
     return design_quasi_lpv(inputs.quasi_lpv, inputs.rho_bounds, **common)
 

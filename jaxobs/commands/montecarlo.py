@@ -3,11 +3,15 @@
     jaxobs montecarlo --estimator {nlpv,ekf,ekf-cd} --seeds N [--dt DT] [--t-final T]
                       [--noise {paper,sde}] [--design design.json] --out mc.json
 
-The JSON holds estimator, seeds, dt, t_final, noise, windows ({"0-15": {mean, std, median}, ...}:
-per-state L2 errors over seeds), diverged (count), wall_seconds, ns_per_seed_step. Noise maps
-default to the paper's sections: shared (one scalar noise) for nlpv, separate for the EKFs.
-Without --design, nlpv runs a Theorem 1 design with every gain entry bounded by 100, computed
-here (``jaxobs.study.montecarlo.default_design``; about 10 s).
+The JSON holds estimator, seeds, dt, t_final, noise, noise_maps, windows ({"0-15": {mean, std,
+median}, ...}: per-state L2 errors over seeds), diverged (count), wall_seconds, ns_per_seed_step,
+and the estimator's settings (nlpv: "design", with the noise maps it was solved for and the
+certificate's verdict on this run's truth; mhe: "mhe", with its weighting). Every estimator runs
+on the same truth by default: separate process and measurement noise (--noise-maps separate).
+Without --design, nlpv runs the default design solved for the run's noise maps
+(``jaxobs.study.montecarlo.default_design``; about 20 s). A --design file is re-verified on this
+run's truth; an unverified one, or one solved for other noise maps or another system, is refused
+unless --allow-unverified-design (recorded in the JSON).
 """
 
 from __future__ import annotations
@@ -23,10 +27,14 @@ def add_arguments(p):
     p.add_argument("--estimator", required=True, choices=sorted(ESTIMATORS),
                    help="the estimator to run")
     add_scenario_arguments(p, noise_choices=("paper", "sde"))
-    p.set_defaults(seeds=1000, noise_maps=None)
+    p.set_defaults(seeds=1000)
     p.add_argument("--design", default=None, metavar="FILE",
-                   help="design JSON for nlpv (`jaxobs design --out`); default: Theorem 1 with "
-                        "gains bounded by 100, computed on the fly")
+                   help="design JSON for nlpv (`jaxobs design --out`); default: the default "
+                        "design for the run's noise maps, computed on the fly")
+    p.add_argument("--allow-unverified-design", action="store_true",
+                   help="nlpv: run a design that fails the certificate check on this run's "
+                        "truth or was solved for other noise maps (a warning, recorded in the "
+                        "JSON)")
     p.add_argument("--solver", default=None,
                    help="diffrax solver of nlpv / ekf-cd between samples (default tsit5)")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
@@ -35,6 +43,9 @@ def add_arguments(p):
     p.add_argument("--mhe-dt", type=float, default=0.05,
                    help="mhe: its sample time, a whole multiple of --dt (default 0.05)")
     p.add_argument("--horizon", type=int, default=10, help="mhe: horizon N (default 10)")
+    p.add_argument("--weighting", default=None, choices=("noise-model", "paper"),
+                   help="mhe: weights from the scenario's noise model (default, as `jaxobs "
+                        "reproduce`) or the paper's printed weights")
     p.add_argument("--out", required=True, help="output JSON file")
 
 
@@ -57,36 +68,46 @@ class _Progress:
 
 
 def run(args) -> int:
-    from jaxobs._validation import JaxobsError
+    from jaxobs._validation import JaxobsError, check_positive
     from jaxobs.design.io import load_design, write_json_atomic
-    from jaxobs.study.montecarlo import default_design, montecarlo
+    from jaxobs.study.montecarlo import (
+        DEFAULT_DESIGN_LABEL,
+        check_mhe_horizon,
+        default_design,
+        montecarlo,
+    )
 
     out = check_writable(args.out)
     if args.chunk < 1:
         raise JaxobsError(f"--chunk: expected at least 1, got {args.chunk}")
-    if args.noise_maps is None:
-        args.noise_maps = "shared" if args.estimator == "nlpv" else "separate"
     scenario = scenario_from_args(args, noise_choices=("paper", "sde"))
     interactive = sys.stdout.isatty()
-    design, design_source = None, None
-    if args.design is not None:
-        if args.estimator != "nlpv":
-            raise JaxobsError(f"--design: only the nlpv estimator uses a design, not "
-                              f"{args.estimator}")
-        design, design_source = load_design(args.design), args.design
-    elif args.estimator == "nlpv":
-        if interactive:
-            print("computing the default design (Theorem 1, gain bound 100) ...", flush=True)
-        design = default_design(gain_bound=100.0)
-        design_source = "computed: Theorem 1 with gain bound 100 (default_design)"
+    if args.estimator != "nlpv" and (args.design is not None or args.allow_unverified_design):
+        raise JaxobsError(f"--design, --allow-unverified-design: only the nlpv estimator uses a "
+                          f"design, not {args.estimator}")
     options = {} if args.solver is None else {"solver": args.solver}
     if args.estimator == "mhe":
         if args.solver is not None:
             raise JaxobsError("--solver: applies to nlpv and ekf-cd, not mhe")
-        options = {"mhe_dt": args.mhe_dt, "horizon": args.horizon}
-    elif args.mhe_dt != 0.05 or args.horizon != 10:
-        raise JaxobsError(f"--mhe-dt, --horizon: apply to the mhe estimator, not "
+        check_positive("--mhe-dt", args.mhe_dt)
+        check_mhe_horizon(args.horizon, args.mhe_dt, args.dt, args.t_final,
+                          names=("--horizon", "--mhe-dt"))
+        options = {"mhe_dt": args.mhe_dt, "horizon": args.horizon,
+                   "weighting": args.weighting or "noise-model"}
+    elif args.mhe_dt != 0.05 or args.horizon != 10 or args.weighting is not None:
+        raise JaxobsError(f"--mhe-dt, --horizon, --weighting: apply to the mhe estimator, not "
                           f"{args.estimator}")
+    design, design_source = None, None
+    if args.design is not None:
+        design, design_source = load_design(args.design), args.design
+    elif args.estimator == "nlpv":
+        if interactive:
+            print(f"computing the default design ({DEFAULT_DESIGN_LABEL}, {args.noise_maps} "
+                  "noise) ...", flush=True)
+        design = default_design(noise_maps=args.noise_maps)
+        design_source = f"computed: {DEFAULT_DESIGN_LABEL} (default_design)"
+    if args.estimator == "nlpv":
+        options["allow_unverified"] = args.allow_unverified_design
     result = montecarlo(args.estimator, seeds=args.seeds, scenario=scenario, design=design,
                         chunk=args.chunk, progress=_Progress(args.estimator, interactive),
                         **options)

@@ -8,8 +8,11 @@ Defaults (each recorded in ``ArmDesignInputs.sources`` and in the design file's 
   (the mean value steps need the segment from x^ to x inside the box). It gives
   Gamma = diag(1, 1, 2 max|x3|, 2 max|x4|) = diag(1, 1, 2, 2.033);
 - rho box (quasi-LPV baseline): the empirical range of rho on the same nominal trajectory;
-- check trajectory: the paper scenario's noisy truth with the shared noise (E = 1_4, D = 1_2),
-  seed 0, the truth the NLPV observer is run on.
+- noise maps: ``noise_maps`` "shared" (E = 1_4, D = 1_2, the paper's Theorem 1 study and its
+  Table 1) or "separate" (E = [I4 0], D = [0 I2], the EKF section's truth that Table 2's rows
+  run on); the embedding, the LMI and the check trajectory all use the same one;
+- check trajectory: the paper scenario's noisy truth with those noise maps, seed 0, states and
+  measurements (the certificate schedules on theta(y), as the observer does).
 A bounds file (``jaxobs bounds`` format) replaces the theta box (all theta names required), the
 state box (x1..xn, all or none) and the rho box (rho1..rho10, all or none).
 """
@@ -34,7 +37,8 @@ from jaxobs.design.polytope import (
 
 class ArmDesignInputs(NamedTuple):
     """What the arm's designs need. Boxes are {name: (lo, hi)}; gamma (m, n); jacobian
-    (lower, upper) each (m, n); check_states (S, N+1, n)."""
+    (lower, upper) each (m, n); check_states (S, N+1, n) and check_outputs (S, N+1, p) of the
+    check trajectory; noise_maps "shared" or "separate"."""
 
     embedding: object
     quasi_lpv: object
@@ -45,6 +49,13 @@ class ArmDesignInputs(NamedTuple):
     jacobian: tuple[np.ndarray, np.ndarray]
     check_states: np.ndarray
     sources: dict
+    check_outputs: np.ndarray | None = None
+    noise_maps: str = "shared"
+
+    @property
+    def check_trajectory(self):
+        """(states, measurements) for ``check_certificate(trajectory=...)``."""
+        return (self.check_states, self.check_outputs)
 
 
 def _group(bounds: Mapping, names, what: str, src: str):
@@ -60,19 +71,24 @@ def _group(bounds: Mapping, names, what: str, src: str):
 
 def arm_design_inputs(
     bounds: Mapping | None = None, *, bounds_source: str = "bounds", check_seeds: int = 1,
+    noise_maps: str = "shared",
 ) -> ArmDesignInputs:
     """Bounds, Gamma and check trajectory for the paper's arm (module docstring).
 
     ``bounds``: an optional {name: [lo, hi]} dict as ``jaxobs bounds`` writes it (read with
-    ``polytope.read_bounds_file``); ``bounds_source`` names it in messages.
+    ``polytope.read_bounds_file``); ``bounds_source`` names it in messages. ``noise_maps``:
+    "shared" (default, the paper's Theorem 1 study) or "separate".
     """
     from jaxobs.simulate import paper_scenario, simulate
     from jaxobs.systems.two_link_arm import arm_nlpv, arm_quasi_lpv
 
-    emb, qlpv = arm_nlpv(), arm_quasi_lpv()
+    if noise_maps not in ("shared", "separate"):
+        raise JaxobsError(f"noise_maps: expected 'shared' or 'separate', got {noise_maps!r}")
+    emb, qlpv = arm_nlpv(noise=noise_maps), arm_quasi_lpv(noise=noise_maps)
     state_names = [f"x{i + 1}" for i in range(emb.system.n_states)]
     nominal = np.asarray(simulate(paper_scenario(noise_maps="shared", variance=0.0), 1).x[0])
-    noisy = np.asarray(simulate(paper_scenario(noise_maps="shared"), check_seeds).x)
+    check = simulate(paper_scenario(noise_maps=noise_maps), check_seeds)
+    noisy, outputs = np.asarray(check.x), np.asarray(check.y)
     sources = {}
     given = dict(bounds or {})
     if bounds is not None:
@@ -98,8 +114,9 @@ def arm_design_inputs(
         sources["rho_bounds"] = f"{bounds_source}"
     jac_box = hull_with_point(state_box, np.zeros(len(state_names)))
     sources["jacobian_box"] = "state box widened to hold the observer's x^(0) = 0"
-    sources["check_trajectory"] = (f"paper scenario, shared noise (E = 1_4, D = 1_2), "
-                                   f"seeds 0..{check_seeds - 1}")
+    maps = "E = 1_4, D = 1_2" if noise_maps == "shared" else "E = [I4 0], D = [0 I2]"
+    sources["check_trajectory"] = (f"paper scenario, {noise_maps} noise ({maps}), seeds "
+                                   f"0..{check_seeds - 1}, theta(y) from its measurements")
     lo, hi = jacobian_bounds(emb.nonlinearity, jac_box, emb.f_dependence)
     return ArmDesignInputs(
         embedding=emb, quasi_lpv=qlpv,
@@ -107,5 +124,5 @@ def arm_design_inputs(
         state_bounds=bounds_dict(jac_box, state_names),
         rho_bounds=bounds_dict(rho_box, qlpv.rho_names),
         gamma=gamma_from_jacobian_bounds(lo, hi), jacobian=(lo, hi), check_states=noisy,
-        sources=sources,
+        sources=sources, check_outputs=outputs, noise_maps=noise_maps,
     )

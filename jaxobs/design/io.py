@@ -6,7 +6,9 @@ A design file is JSON with these keys (matrices as nested lists, row-major):
     ({name: [lo, hi]}), gain_parameters (names of the parameters L is affine in, in order),
     gamma, E, D, C, P, M, R (list), L (list; L[0] = L0, L[j] multiplies gain_parameters[j-1]),
     max_vertex_eig, solve_seconds, gain_bound (null or K), checks ({...}), notes,
-    synthesis ({...}: how it was solved; optional)
+    synthesis ({...}: how it was solved; optional), noise_maps ("shared", "separate" or
+    "custom": the noise model E, D were solved for; written for the reader, checked against
+    E and D on load)
 
 A method without a nonlinearity (the quasi-LPV baseline) stores gamma as [] (0 rows) and M as [].
 
@@ -71,6 +73,11 @@ class Design:
         return self.C.shape[0]
 
     @property
+    def noise_maps(self) -> str:
+        """The noise model of E, D (``noise_maps_name``)."""
+        return noise_maps_name(self.E, self.D)
+
+    @property
     def max_gain(self) -> float:
         """Largest |entry| over every L_j."""
         return float(max(np.max(np.abs(Lj)) for Lj in self.L)) if self.L else float("nan")
@@ -107,7 +114,23 @@ class Design:
             elif isinstance(v, tuple):
                 v = list(v)
             out[f.name] = _plain(v)
+        out["noise_maps"] = self.noise_maps
         return out
+
+
+def noise_maps_name(E, D) -> str:
+    """"shared" for E = 1_n, D = 1_p (one scalar noise), "separate" for E = [I_n 0],
+    D = [0 I_p] (process and measurement noise apart), else "custom"."""
+    E, D = np.asarray(E, dtype=float), np.asarray(D, dtype=float)
+    n, p = E.shape[0], D.shape[0]
+    if E.shape == (n, 1) and D.shape == (p, 1) and np.all(E == 1) and np.all(D == 1):
+        return "shared"
+    sep_e = np.hstack([np.eye(n), np.zeros((n, p))])
+    sep_d = np.hstack([np.zeros((p, n)), np.eye(p)])
+    if E.shape == sep_e.shape and D.shape == sep_d.shape and np.array_equal(E, sep_e) \
+            and np.array_equal(D, sep_d):
+        return "separate"
+    return "custom"
 
 
 def _plain(v):
@@ -225,6 +248,9 @@ def design_from_json(data: dict[str, Any], src: str = "design") -> Design:
         if getattr(d, key).shape != shape:
             raise JaxobsError(f"{src}: key {key!r} expected shape {shape}, got "
                               f"{getattr(d, key).shape}")
+    if "noise_maps" in data and data["noise_maps"] != d.noise_maps:
+        raise JaxobsError(f"{src}: key 'noise_maps' says {data['noise_maps']!r} but E, D are "
+                          f"the {d.noise_maps!r} noise model")
     if len(d.L) != 1 + len(d.gain_parameters):
         raise JaxobsError(f"{src}: key 'L' expected {1 + len(d.gain_parameters)} matrices "
                           f"(L0 and one per gain parameter), got {len(d.L)}")

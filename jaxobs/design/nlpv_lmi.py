@@ -372,11 +372,13 @@ def finish_design(
 
 def attach_certificate(design: Design, embedding, *, trajectory=None, n_random: int = 10_000,
                        check: bool = True) -> Design:
-    """Run the independent check and record it (``verified``, ``checks``, ``max_vertex_eig``)."""
+    """Absorb the solver's excess (``certificate.absorb_excess``), run the independent strict
+    check and record it (``verified``, ``checks``, ``max_vertex_eig``)."""
     if not check:
         return design
-    from jaxobs.design.certificate import check_certificate
+    from jaxobs.design.certificate import absorb_excess, check_certificate
 
+    design = absorb_excess(design, embedding)
     report = check_certificate(design, embedding, trajectory=trajectory, n_random=n_random)
     return design.replace(verified=bool(report["verified"]), checks=report,
                           max_vertex_eig=float(report["vertices"]["max_eig"]))

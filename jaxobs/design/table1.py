@@ -84,7 +84,7 @@ def table1_rows(
         for k in (None, gain_bound):
             try:
                 d = calls[method](sigma=sigma, gain_bound=k, gain_norm=gain_norm,
-                                  trajectory=inputs.check_states, n_random=n_random)
+                                  trajectory=inputs.check_trajectory, n_random=n_random)
                 rows.append(design_summary(d))
             except InfeasibleDesign as exc:
                 rows.append(infeasible_summary(method, k, exc, sigma))

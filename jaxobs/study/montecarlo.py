@@ -18,6 +18,7 @@ the chunking. Divergence (a seed whose estimate holds NaN or inf) is counted by
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -149,8 +150,12 @@ def _no_options(unused: dict, name: str) -> None:
         raise JaxobsError(f"{name}: unknown option(s) {', '.join(sorted(unused))}")
 
 
-def embedding_for(system):
-    """The NLPV embedding of a known system (the two-link arm) with the same noise maps."""
+def embedding_for(system, *, clip_box=None):
+    """The NLPV embedding of a known system (the two-link arm) with the same noise maps.
+
+    ``clip_box`` (n_theta, 2): the observer schedules on theta(y) clipped into this box (the
+    design's), so every theta it uses is one the LMI was solved for (``clip_scheduling``).
+    """
     from jaxobs.systems.two_link_arm import arm_nlpv
 
     if system.name != "two_link_arm":
@@ -161,43 +166,158 @@ def embedding_for(system):
     emb = arm_nlpv(noise=noise)
     if not np.allclose(np.asarray(emb.system.C), np.asarray(system.C)):
         raise JaxobsError("system: its C differs from the arm's; pass embedding=")
-    return emb
+    return emb if clip_box is None else clip_scheduling(emb, clip_box)
 
 
-def default_design(embedding=None, *, gain_bound: float = 100.0):
-    """The design the nlpv estimator runs when none is given: Theorem 1 with every gain entry
-    bounded by ``gain_bound`` (``jaxobs.design.nlpv_lmi.design_nlpv``, the paper's theta bounds
-    and Gamma from ``jaxobs.design.defaults``), for the arm."""
+def clip_scheduling(embedding, box):
+    """``embedding`` whose theta(y) is clipped into ``box`` (n_theta, 2) (theta(x) unchanged)."""
+    import functools
+
+    from jaxobs.systems.base import NLPVEmbedding
+
+    box = np.asarray(box, dtype=float)
+    if box.shape != (len(embedding.theta_names), 2):
+        raise JaxobsError(f"clip_box: expected shape ({len(embedding.theta_names)}, 2), got "
+                          f"{box.shape}")
+    return NLPVEmbedding(
+        embedding.system, embedding.theta_names, embedding.scheduling, embedding.A,
+        embedding.G, embedding.B, embedding.nonlinearity, embedding.f_dependence,
+        scheduling_from_output=functools.partial(_clipped, embedding.scheduling_from_output,
+                                                 tuple(map(tuple, box))),
+        gain_parameters=embedding.gain_parameters)
+
+
+def _clipped(theta_of_y, box, y):
+    lo, hi = jnp.asarray(box).T
+    return jnp.clip(theta_of_y(y), lo, hi)
+
+
+#: What ``default_design`` solves (the best NLPV design of the sweep in the README's reading).
+DEFAULT_DESIGN_LABEL = ("H2 design (DMVT treatment, noise-intensity weights, the paper's theta "
+                        "box, theta(y) clipped into it)")
+DESIGN_KINDS = ("h2", "theorem1")
+
+
+def default_design(embedding=None, *, noise_maps: str = "separate", kind: str = "h2",
+                   gain_bound: float = 100.0, sigma: float | None = None, scenario=None):
+    """The design the nlpv estimator runs when none is given, solved for ``noise_maps``.
+
+    kind "h2" (default, the best of the sweep): ``jaxobs.design.h2.design_h2`` with the DMVT
+    treatment of the nonlinearity, noise weights from the noise intensities of ``scenario``
+    (default the paper scenario with these noise maps) and sigma 0; "theorem1": Theorem 1 with
+    every gain entry bounded by ``gain_bound`` and sigma (default 0.01). Both on the paper's
+    theta bounds and the Jacobian box / Gamma of ``jaxobs.design.defaults``; the certificate
+    is checked on theta(y) clipped into that box (how the observer schedules by default).
+    """
     from jaxobs.design.defaults import arm_design_inputs
-    from jaxobs.design.nlpv_lmi import design_nlpv
+    from jaxobs.simulate import paper_scenario
 
-    a = arm_design_inputs()
+    check_choice("kind", kind, DESIGN_KINDS)
+    a = arm_design_inputs(noise_maps=noise_maps)
     emb = a.embedding if embedding is None else embedding
-    return design_nlpv(emb, a.theta_bounds, a.gamma, gain_bound=gain_bound,
-                       trajectory=a.check_states)
+    box = np.array([a.theta_bounds[n] for n in emb.theta_names])
+    check = (a.check_states, a.check_outputs)
+    clipped = clip_scheduling(emb, box)
+    syn = {"bounds_sources": a.sources, "state_bounds": a.state_bounds,
+           "scheduling": "theta(y) clipped into theta_bounds"}
+    if kind == "theorem1":
+        from jaxobs.design.nlpv_lmi import DEFAULT_SIGMA, design_nlpv
+
+        return design_nlpv(clipped, a.theta_bounds, a.gamma, gain_bound=gain_bound,
+                           sigma=DEFAULT_SIGMA if sigma is None else sigma, trajectory=check,
+                           synthesis=syn)
+    from jaxobs.design.h2 import design_h2, noise_intensity_weights
+
+    sc = paper_scenario(noise_maps=noise_maps) if scenario is None else scenario
+    return design_h2(clipped, a.theta_bounds, treatment="dmvt", jacobian_bounds=a.jacobian,
+                     sigma=0.0 if sigma is None else sigma,
+                     noise_weights=noise_intensity_weights(sc), trajectory=check,
+                     synthesis=syn)
+
+
+def verify_design_for_run(design, embedding, scenario, *, allow_unverified: bool = False,
+                          flag: str = "allow_unverified=True"):
+    """Re-check ``design`` where it is used: the certificate on seed 0 of ``scenario`` (theta(y)
+    from its noisy measurements), the system and the noise maps of the run's truth.
+
+    The verdict replaces ``design.verified``. A design that is unverified, solved for another
+    system or for other noise maps is refused (``JaxobsError``) unless ``allow_unverified``;
+    then every problem is returned as a warning. Returns (design, record for the results).
+    """
+    from jaxobs.design.certificate import check_certificate
+    from jaxobs.design.io import noise_maps_name
+    from jaxobs.simulate import simulate
+
+    system = scenario.system
+    problems = []
+    if design.system != system.name:
+        problems.append(f"solved for system {design.system!r}, the run's is {system.name!r}")
+    run_maps = noise_maps_name(system.E, system.D)
+    E, D = np.asarray(system.E), np.asarray(system.D)
+    same = (np.shape(design.E) == E.shape and np.shape(design.D) == D.shape
+            and np.allclose(design.E, E) and np.allclose(design.D, D))
+    if not same:
+        problems.append(f"solved for noise maps {design.noise_maps!r}, the run's truth has "
+                        f"{run_maps!r}")
+    report = None
+    if not problems:
+        check = simulate(scenario, 1)
+        try:
+            report = check_certificate(design, embedding,
+                                       trajectory=(np.asarray(check.x), np.asarray(check.y)))
+        except JaxobsError as exc:
+            problems.append(f"no certificate to check ({exc})")
+    if report is not None and not report["verified"]:
+        failed = [k for k, v in report.items() if isinstance(v, dict) and v.get("ok") is False]
+        why = report.get("trajectory", {}).get("reason")
+        problems.append("not verified by the certificate check (failed: "
+                        f"{', '.join(failed)}{'; ' + why if why else ''})")
+    verified = bool(report is not None and report["verified"])
+    record = {"method": design.method, "status": design.status, "noise_maps": design.noise_maps,
+              "run_noise_maps": run_maps, "gain_bound": design.gain_bound,
+              "max_gain": design.max_gain, "file_verified": design.verified,
+              "verified": verified, "allowed_unverified": bool(allow_unverified and problems),
+              "warnings": problems}
+    if report is not None:
+        tr = report["trajectory"]
+        record["trajectory_check"] = {
+            k: tr.get(k) for k in ("theta_from", "outside_box", "outside_fraction",
+                                   "max_excursion", "box_tolerance", "ok")}
+    if problems and not allow_unverified:
+        raise JaxobsError(f"design ({design.method}): {'; '.join(problems)}; refused (pass "
+                          f"{flag} to run it anyway, recorded in the results)")
+    return design.replace(verified=verified, checks=report or design.checks), record
 
 
 def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
                   solver: str = "tsit5", substeps: int = 1, scheduling: str = "propagated",
-                  embedding=None, **unused):
+                  embedding=None, allow_unverified: bool = False, clip_theta: bool = True,
+                  **unused):
     from jaxobs.estimators import nlpv as NL
 
     _no_options(unused, "nlpv")
     if design is None:
         raise JaxobsError("nlpv: a design is required (jaxobs.design.io.load_design, or "
                           "study.montecarlo.default_design())")
-    emb = embedding_for(scenario.system) if embedding is None else embedding
+    clip = None
+    if clip_theta and design.theta_bounds and embedding is None:
+        clip = np.array([design.theta_bounds[n] for n in design.theta_names])
+    emb = embedding_for(scenario.system, clip_box=clip) if embedding is None else embedding
+    design, record = verify_design_for_run(design, emb, scenario,
+                                           allow_unverified=allow_unverified)
+    if record["warnings"]:
+        print(f"jaxobs: warning: running an unchecked design: {'; '.join(record['warnings'])}",
+              file=sys.stderr)
     cfg = NL.nlpv_config(scenario.dt, solver=solver, substeps=substeps, scheduling=scheduling)
     use_input = _uses_input(u)
     est = NL.nlpv_observer_seeds_last(emb, design, cfg, use_input=use_input)
     run, comp = compiled_runner(est, t, u if use_input else None, chunk,
                                 scenario.system.n_outputs)
     extra = {"observer": {"solver": solver, "substeps": substeps, "scheduling": scheduling,
+                          "theta": ("theta(y) clipped into the design's box" if clip is not None
+                                    else "theta(y)" if embedding is None else "given embedding"),
                           "injection": "backward Euler"},
-             "design": {"method": design.method, "status": design.status,
-                        "gain_bound": design.gain_bound, "max_gain": design.max_gain,
-                        "verified": design.verified},
-             "compile_seconds": comp}
+             "design": record, "compile_seconds": comp}
     return Prepared(lambda y: (t, run(y)), extra)
 
 
@@ -273,11 +393,12 @@ def montecarlo(
     """Simulate ``seeds`` seeds, run ``estimator`` on them, and summarize: the JSON fields.
 
     The scenario is ``scenario`` or ``paper_scenario(noise, dt, t_final, noise_maps, variance)``
-    with noise maps "shared" for nlpv (the paper's NLPV section) and "separate" otherwise (its
-    EKF section) unless given. Seeds are simulated and estimated ``chunk`` at a time (memory and
-    progress; the numbers do not depend on it). Returns {estimator, seeds, dt, t_final, noise,
-    noise_maps, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
-    wall_seconds, ns_per_seed_step (estimator time only, compilation excluded), ...}.
+    with noise maps "separate" (process and measurement noise apart, the paper's EKF section)
+    for every estimator unless given. Seeds are simulated and estimated ``chunk`` at a time
+    (memory and progress; the numbers do not depend on it). Returns {estimator, seeds, dt,
+    t_final, noise, noise_maps, windows {label: {mean, std, median (n,), ...}}, diverged,
+    diverged_seeds, wall_seconds, ns_per_seed_step (estimator time only, compilation
+    excluded), ...}.
     """
     from jaxobs.metrics import error_summary, seed_statistics, window_label
     from jaxobs.simulate import paper_scenario, simulate
@@ -289,8 +410,8 @@ def montecarlo(
     if int(chunk) != chunk or chunk < 1:
         raise JaxobsError(f"chunk: expected a positive integer, got {chunk!r}")
     if scenario is None:
-        if noise_maps is None:
-            noise_maps = "shared" if estimator == "nlpv" else "separate"
+        if noise_maps is None:  # one truth for every estimator (the design must match it)
+            noise_maps = "separate"
         scenario = paper_scenario(noise=noise, dt=dt, t_final=t_final, noise_maps=noise_maps,
                                   variance=variance)
     n_steps = steps_for(scenario.dt, scenario.t_final)
@@ -396,19 +517,41 @@ def mhe_config_for(study=None, *, mhe_dt: float = 0.05, horizon: int | None = No
     return MHEConfig(mhe_dt=mhe_dt, horizon=10 if horizon is None else horizon, **kw)
 
 
+#: MHE weightings: the scenario's noise model (default everywhere) or the paper's printed weights.
+MHE_WEIGHTINGS = ("noise-model", "paper")
+
+
+def check_mhe_horizon(horizon: int, mhe_dt: float, dt: float, t_final: float, *,
+                      names=("horizon", "mhe_dt")) -> None:
+    """Raise unless a window of ``horizon`` MHE steps of ``mhe_dt`` fits the data (0..t_final)."""
+    samples = int(np.floor(t_final / mhe_dt + 1e-9)) + 1
+    if int(horizon) != horizon or horizon < 1:
+        raise JaxobsError(f"{names[0]}: expected a positive integer, got {horizon!r}")
+    if horizon + 1 > samples:
+        raise JaxobsError(f"{names[0]}: a window of {horizon} steps of {names[1]} = {mhe_dt:g} s "
+                          f"needs {horizon + 1} samples, the data (t_final {t_final:g} s) has "
+                          f"{samples}")
+
+
 def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                 mhe_dt: float = 0.05, horizon: int | None = None, **options):
+                 mhe_dt: float = 0.05, horizon: int | None = None,
+                 weighting: str | None = None, **options):
     from jaxobs.estimators.mhe import (
         convergence_statistics,
         mhe_sample_indices,
         run_mhe_batched,
     )
 
-    if study is not None and study.mhe.weighting == "noise-model":
+    if weighting is None:
+        weighting = study.mhe.weighting if study is not None else "noise-model"
+    check_choice("weighting", weighting, MHE_WEIGHTINGS)
+    if horizon is None:
+        horizon = study.mhe.horizon if study is not None else 10
+    check_mhe_horizon(horizon, mhe_dt, scenario.dt, scenario.t_final)
+    if weighting == "noise-model":
         from jaxobs.estimators.mhe import noise_model_config
 
-        config = noise_model_config(scenario, mhe_dt, horizon=horizon or study.mhe.horizon,
-                                    **options)
+        config = noise_model_config(scenario, mhe_dt, horizon=horizon, **options)
     else:
         config = mhe_config_for(study, mhe_dt=mhe_dt, horizon=horizon, **options)
     t_np = np.asarray(t)
@@ -416,7 +559,7 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
     u_arg = None if not _uses_input(u) else jnp.asarray(u)
     run_jit = jax.jit(lambda yy: run_mhe_batched(config, scenario.system, yy, t_np, u_arg))
     diags = []
-    extra = {"mhe": {"mhe_dt": config.mhe_dt, "horizon": config.horizon,
+    extra = {"mhe": {"weighting": weighting, "mhe_dt": config.mhe_dt, "horizon": config.horizon,
                      "solver": config.solver, "max_iters": config.max_iters, "tol": config.tol,
                      "discretisation": config.discretisation, "arrival": config.arrival,
                      "weights": {k: np.asarray(v).tolist()

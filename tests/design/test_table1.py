@@ -17,7 +17,9 @@ def test_table1_rows_and_markdown(arm_inputs):
 
 def test_sweep_command(tmp_path, capsys):
     out = tmp_path / "sweep.json"
-    assert main(["design", "--sweep", "2,20,none", "--out", str(out)]) == 0
+    # the trade-off of the paper's shared noise (mu falls without a bound: L0 D = E cancels)
+    assert main(["design", "--sweep", "2,20,none", "--noise-maps", "shared",
+                 "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "| 2 | infeasible |" in printed and "none (P >= I)" in printed
     rows = json.loads(out.read_text())["rows"]
