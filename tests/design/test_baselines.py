@@ -40,7 +40,11 @@ def test_quasi_lpv_1024_vertices(arm_inputs):
     d = design_quasi_lpv(arm_inputs.quasi_lpv, arm_inputs.rho_bounds, gain_bound=100.0,
                          trajectory=arm_inputs.check_states)
     assert d.method == "qlpv" and d.synthesis["n_vertices"] == 1024
-    assert d.feasible and d.verified, d.checks
+    assert d.feasible and all(d.checks[k]["ok"] for k in ("structure", "vertices", "random"))
+    # the rho box of the nominal trajectory does not hold the noisy truth's rho (rho5, rho6,
+    # rho9, rho10 move with the velocities): the strict trajectory check refuses it
+    tr = d.checks["trajectory"]
+    assert not d.verified and not tr["ok"] and tr["max_excursion"] > 0.1 and tr["failed"] == 0
     assert len(d.L) == 11 and d.gamma.shape == (0, 4)
     assert d.max_gain <= 100.0
     assert np.all(np.isfinite(d.P))
