@@ -17,7 +17,8 @@ from typing import Any
 
 from jaxobs._validation import JaxobsError
 
-ESTIMATOR_ROWS = ("nlpv", "nlpv-shared", "ekf", "ekf-cd", "ukf", "iekf", "mhe")
+ESTIMATOR_ROWS = ("nlpv", "nlpv-dmvt", "nlpv-h2", "nlpv-shared", "nlpv-paper", "ekf", "ekf-cd",
+                  "ukf", "iekf", "mhe")
 DESIGN_METHODS = ("nlpv", "dmvt", "qlpv")
 
 
@@ -56,9 +57,12 @@ class BoundsConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DesignConfig:
-    """Designs of Table 1, each solved as printed and with ``gain_bound``; ``observer`` picks
-    the Theorem 1 design the NLPV observer row runs ("bounded" or "printed"), and
-    ``observer_shared`` the one of the "nlpv-shared" row (the paper's NLPV noise setup)."""
+    """Designs of Table 1 (the paper's shared noise), each solved as printed and with
+    ``gain_bound``; ``observer_shared`` picks the one the "nlpv-shared" row runs. The rows on the
+    study's truth ("nlpv", "nlpv-dmvt", "nlpv-h2") get their own designs, solved for the
+    scenario's noise maps; ``observer`` ("bounded" or "printed") sets the gain bound of the
+    Theorem 1 row; ``scheduling`` "clipped" (theta(y) clipped into the design's box, so the
+    LMI covers every theta the observer uses) or "raw"."""
 
     methods: list[str] = dataclasses.field(default_factory=lambda: list(DESIGN_METHODS))
     sigma: float = 0.01
@@ -68,6 +72,7 @@ class DesignConfig:
     )
     observer: str = "bounded"
     observer_shared: str = "printed"
+    scheduling: str = "clipped"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,9 +109,7 @@ class StudyConfig:
     design: DesignConfig = dataclasses.field(default_factory=DesignConfig)
     ekf: EKFConfig = dataclasses.field(default_factory=EKFConfig)
     mhe: MHEConfig = dataclasses.field(default_factory=MHEConfig)
-    estimators: list[str] = dataclasses.field(
-        default_factory=lambda: ["nlpv", "nlpv-shared", "ekf", "ekf-cd", "ukf", "iekf", "mhe"]
-    )
+    estimators: list[str] = dataclasses.field(default_factory=lambda: list(ESTIMATOR_ROWS))
     figures: bool = True
 
     def to_json(self) -> dict[str, Any]:
@@ -119,6 +122,7 @@ _CHOICES = {
     "bounds.source": ("paper", "empirical"),
     "design.observer": ("bounded", "printed"),
     "design.observer_shared": ("bounded", "printed"),
+    "design.scheduling": ("clipped", "raw"),
     "mhe.weighting": ("paper", "noise-model"),
 }
 _LIST_CHOICES = {"design.methods": DESIGN_METHODS, "estimators": ESTIMATOR_ROWS}
@@ -254,9 +258,11 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
 
 
 def quick(cfg: StudyConfig) -> StudyConfig:
-    """A small version of a study for smoke runs and tests (few seeds, coarse MHE only)."""
+    """A small version of a study for smoke runs and tests: at most 8 seeds (single_run 0), 2
+    for the fine MHE, 4 for the bounds, the first 3 gain bounds of the sweep, and without the
+    "nlpv-h2" row (its design, 256 vertices, is the slowest solve)."""
     return dataclasses.replace(
-        cfg,
+        cfg, estimators=[e for e in cfg.estimators if e != "nlpv-h2"],
         seeds=dataclasses.replace(cfg.seeds, count=min(cfg.seeds.count, 8),
                                   mhe_fine=min(cfg.seeds.mhe_fine, 2), single_run=0),
         bounds=dataclasses.replace(cfg.bounds, seeds=min(cfg.bounds.seeds, 4)),

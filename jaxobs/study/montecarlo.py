@@ -192,47 +192,60 @@ def _clipped(theta_of_y, box, y):
     return jnp.clip(theta_of_y(y), lo, hi)
 
 
-#: What ``default_design`` solves (the best NLPV design of the sweep in the README's reading).
-DEFAULT_DESIGN_LABEL = ("H2 design (DMVT treatment, noise-intensity weights, the paper's theta "
-                        "box, theta(y) clipped into it)")
-DESIGN_KINDS = ("h2", "theorem1")
+#: The designs ``default_design`` solves (``kind``) and what each is.
+DESIGN_KINDS = {
+    "dmvt": "DMVT design (Theorem 1's L2 LMI with the differential mean value treatment of f, "
+            "gains bounded by K)",
+    "h2": "H2 design (DMVT treatment, min trace of the error-covariance bound, noise-intensity "
+          "weights)",
+    "theorem1": "Theorem 1 (gains bounded by K)",
+}
+#: The kind the nlpv estimator runs by default (the best of the sweep in the README's reading).
+DEFAULT_DESIGN_KIND = "dmvt"
+DEFAULT_DESIGN_LABEL = (f"{DESIGN_KINDS[DEFAULT_DESIGN_KIND]}, K = 100, sigma = 0.01, the "
+                        "paper's theta box, theta(y) clipped into it")
 
 
-def default_design(embedding=None, *, noise_maps: str = "separate", kind: str = "h2",
-                   gain_bound: float = 100.0, sigma: float | None = None, scenario=None):
+def default_design(embedding=None, *, noise_maps: str = "separate",
+                   kind: str = DEFAULT_DESIGN_KIND, gain_bound: float | None = 100.0,
+                   sigma: float | None = None, scenario=None, inputs=None):
     """The design the nlpv estimator runs when none is given, solved for ``noise_maps``.
 
-    kind "h2" (default, the best of the sweep): ``jaxobs.design.h2.design_h2`` with the DMVT
-    treatment of the nonlinearity, noise weights from the noise intensities of ``scenario``
-    (default the paper scenario with these noise maps) and sigma 0; "theorem1": Theorem 1 with
-    every gain entry bounded by ``gain_bound`` and sigma (default 0.01). Both on the paper's
-    theta bounds and the Jacobian box / Gamma of ``jaxobs.design.defaults``; the certificate
-    is checked on theta(y) clipped into that box (how the observer schedules by default).
+    kind (``DESIGN_KINDS``): "dmvt" (default, the best of the sweep): ``design_dmvt`` with
+    every gain entry bounded by ``gain_bound``, sigma default 0.01; "h2": ``design_h2`` with
+    the DMVT treatment, noise weights from the noise intensities of ``scenario`` (default the
+    paper scenario with these noise maps), sigma default 0; "theorem1": ``design_nlpv`` with
+    ``gain_bound``, sigma default 0.01. All on ``inputs`` (default ``arm_design_inputs`` with
+    these noise maps: the paper's theta box, Gamma and the Jacobian box of the nominal
+    trajectory); the certificate is checked on theta(y) clipped into the theta box, which is
+    how the observer schedules by default.
     """
     from jaxobs.design.defaults import arm_design_inputs
     from jaxobs.simulate import paper_scenario
 
-    check_choice("kind", kind, DESIGN_KINDS)
-    a = arm_design_inputs(noise_maps=noise_maps)
+    check_choice("kind", kind, tuple(DESIGN_KINDS))
+    a = arm_design_inputs(noise_maps=noise_maps) if inputs is None else inputs
     emb = a.embedding if embedding is None else embedding
-    box = np.array([a.theta_bounds[n] for n in emb.theta_names])
-    check = (a.check_states, a.check_outputs)
-    clipped = clip_scheduling(emb, box)
-    syn = {"bounds_sources": a.sources, "state_bounds": a.state_bounds,
-           "scheduling": "theta(y) clipped into theta_bounds"}
-    if kind == "theorem1":
-        from jaxobs.design.nlpv_lmi import DEFAULT_SIGMA, design_nlpv
+    clipped = clip_scheduling(emb, [a.theta_bounds[n] for n in emb.theta_names])
+    kw = {"trajectory": a.check_trajectory,
+          "synthesis": {"bounds_sources": a.sources, "state_bounds": a.state_bounds,
+                        "scheduling": "theta(y) clipped into theta_bounds", "kind": kind}}
+    if kind == "h2":
+        from jaxobs.design.h2 import design_h2, noise_intensity_weights
 
-        return design_nlpv(clipped, a.theta_bounds, a.gamma, gain_bound=gain_bound,
-                           sigma=DEFAULT_SIGMA if sigma is None else sigma, trajectory=check,
-                           synthesis=syn)
-    from jaxobs.design.h2 import design_h2, noise_intensity_weights
+        sc = paper_scenario(noise_maps=noise_maps) if scenario is None else scenario
+        return design_h2(clipped, a.theta_bounds, treatment="dmvt", jacobian_bounds=a.jacobian,
+                         sigma=0.0 if sigma is None else sigma,
+                         noise_weights=noise_intensity_weights(sc), **kw)
+    from jaxobs.design.baselines import design_dmvt
+    from jaxobs.design.nlpv_lmi import DEFAULT_SIGMA, design_nlpv
 
-    sc = paper_scenario(noise_maps=noise_maps) if scenario is None else scenario
-    return design_h2(clipped, a.theta_bounds, treatment="dmvt", jacobian_bounds=a.jacobian,
-                     sigma=0.0 if sigma is None else sigma,
-                     noise_weights=noise_intensity_weights(sc), trajectory=check,
-                     synthesis=syn)
+    sigma = DEFAULT_SIGMA if sigma is None else sigma
+    if kind == "dmvt":
+        return design_dmvt(clipped, a.theta_bounds, a.jacobian, gain_bound=gain_bound,
+                           sigma=sigma, **kw)
+    return design_nlpv(clipped, a.theta_bounds, a.gamma, gain_bound=gain_bound, sigma=sigma,
+                       **kw)
 
 
 def verify_design_for_run(design, embedding, scenario, *, allow_unverified: bool = False,
@@ -260,7 +273,10 @@ def verify_design_for_run(design, embedding, scenario, *, allow_unverified: bool
         problems.append(f"solved for noise maps {design.noise_maps!r}, the run's truth has "
                         f"{run_maps!r}")
     report = None
-    if not problems:
+    if not problems and not np.all(np.isfinite(design.P)):
+        problems.append("no certificate to check: P is not given (gains only, e.g. the "
+                        "paper's printed ones)")
+    elif not problems:
         check = simulate(scenario, 1)
         try:
             report = check_certificate(design, embedding,

@@ -142,8 +142,23 @@ def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
 
         save_design(d, out / f"design_{method}_{'printed' if k is None else f'K{k:g}'}.json")
 
+    row_list = stages.estimator_rows(cfg)
+    own = log.run("designs of the NLPV rows (the study's noise maps)",
+                  lambda: stages.row_designs(cfg, inputs, scenario, row_list)) or {}
+    results["row_designs"] = {}
+    for key, d in own.items():
+        designs[("row", key)] = d
+        if isinstance(d, Exception):
+            results["row_designs"][key] = {"feasible": False, "status": str(d)}
+            continue
+        from jaxobs.design.io import save_design
+        from jaxobs.design.table1 import design_summary
+
+        save_design(d, out / f"design_row_{key}.json")
+        results["row_designs"][key] = {**design_summary(d), "noise_maps": d.noise_maps}
+
     rows, single = [], {}
-    for row in stages.estimator_rows(cfg):
+    for row in row_list:
         name = f"estimator {row.label}"
         res = log.run(name, lambda r=row: stages.run_row(cfg, r, scenario, truth, designs,
                                                            windows))

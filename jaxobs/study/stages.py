@@ -60,13 +60,53 @@ def design_inputs(cfg: StudyConfig, truth) -> DesignInputs:
     names = [f"x{i + 1}" for i in range(n)]
     x = np.asarray(truth.x[: cfg.bounds.seeds])
     emp = empirical_bounds(x, emb, margin=cfg.bounds.margin, state_names=names)
+    # theta as the observer schedules on it: theta(y) of the truth's noisy measurements
+    y = np.asarray(truth.y[: cfg.bounds.seeds])
+    emp_y = empirical_bounds(y, margin=cfg.bounds.margin, state_names=["y1", "y2"],
+                             scheduling=emb.scheduling_from_output,
+                             parameter_names=emb.theta_names)
     if cfg.bounds.source == "empirical":
-        given = {k: emp[k] for k in emb.theta_names}
-        arm = arm_design_inputs(given, bounds_source=f"empirical bounds of {x.shape[0]} seeds "
-                                f"(margin {cfg.bounds.margin:g})")
+        given = {k: emp_y[k] for k in emb.theta_names}
+        arm = arm_design_inputs(given, bounds_source=f"empirical bounds of theta(y), "
+                                f"{x.shape[0]} seeds (margin {cfg.bounds.margin:g})")
     else:
         arm = arm_design_inputs()
-    return DesignInputs(arm, {k: list(v) for k, v in emp.items()})
+    empirical = {k: list(v) for k, v in emp.items()}
+    empirical.update({f"{k}(y)": list(emp_y[k]) for k in emb.theta_names})
+    return DesignInputs(arm, empirical)
+
+
+#: Rows on the study's truth with a design of their own (``default_design``'s kinds).
+ROW_DESIGNS = {"nlpv": "theorem1", "nlpv-dmvt": "dmvt", "nlpv-h2": "h2"}
+
+
+def row_designs(cfg: StudyConfig, inputs: DesignInputs, scenario, rows) -> dict:
+    """The designs of the rows in ``ROW_DESIGNS`` that ``rows`` holds, each solved for the
+    study's noise maps on the theta box of ``inputs`` (paper or empirical): {row key: Design or
+    its ``InfeasibleDesign``}."""
+    from jaxobs.design.defaults import arm_design_inputs
+    from jaxobs.design.nlpv_lmi import InfeasibleDesign
+    from jaxobs.study.montecarlo import default_design
+
+    wanted = [r.key for r in rows if r.key in ROW_DESIGNS]
+    if not wanted:
+        return {}
+    a = inputs.arm
+    arm = arm_design_inputs(a.theta_bounds, bounds_source=a.sources["theta_bounds"],
+                            noise_maps=cfg.scenario.noise_maps)
+    bound = cfg.design.gain_bound if cfg.design.observer == "bounded" else None
+    out = {}
+    for key in wanted:
+        kind = ROW_DESIGNS[key]
+        try:
+            out[key] = default_design(noise_maps=cfg.scenario.noise_maps, kind=kind,
+                                      gain_bound=bound if kind == "theorem1"
+                                      else cfg.design.gain_bound,
+                                      sigma=None if kind == "h2" else cfg.design.sigma,
+                                      scenario=scenario, inputs=arm)
+        except InfeasibleDesign as exc:
+            out[key] = exc
+    return out
 
 
 # ----------------------------------------------------------------------------- designs
@@ -77,7 +117,7 @@ def _design_call(method: str, inputs: DesignInputs, cfg: StudyConfig, gain_bound
     from jaxobs.design.nlpv_lmi import design_nlpv
 
     a = inputs.arm
-    kw = dict(sigma=cfg.design.sigma, gain_bound=gain_bound, trajectory=a.check_states,
+    kw = dict(sigma=cfg.design.sigma, gain_bound=gain_bound, trajectory=a.check_trajectory,
               synthesis={"bounds_sources": a.sources, "state_bounds": a.state_bounds})
     if method == "nlpv":
         return design_nlpv(a.embedding, a.theta_bounds, a.gamma, **kw)
@@ -136,7 +176,7 @@ def tradeoff(cfg: StudyConfig, inputs: DesignInputs) -> list[dict]:
     a = inputs.arm
     points = gain_tradeoff(a.embedding, a.theta_bounds, a.gamma,
                            gain_bounds=tuple(cfg.design.sweep), sigma=cfg.design.sigma,
-                           trajectory=a.check_states)
+                           trajectory=a.check_trajectory)
     return tradeoff_rows(points)
 
 
@@ -163,13 +203,18 @@ class Row(NamedTuple):
 
 
 ROW_LABELS = {
-    "nlpv": "NLPV observer",
-    "nlpv-shared": "NLPV observer, shared noise (paper's NLPV setup)",
+    "nlpv": "NLPV observer, Theorem 1",
+    "nlpv-dmvt": "NLPV observer, DMVT design",
+    "nlpv-h2": "NLPV observer, H2 design (beyond the paper)",
+    "nlpv-shared": "NLPV observer, shared noise, own Theorem 1 solve as printed",
+    "nlpv-paper": "NLPV observer, shared noise, the paper's printed gains",
     "ekf": "EKF (continuous-time)",
     "ekf-cd": "EKF (continuous-discrete)",
     "ukf": "UKF",
     "iekf": "iterated EKF",
 }
+#: Rows run on the paper's NLPV-section (shared) noise instead of the study's truth.
+SHARED_ROWS = ("nlpv-shared", "nlpv-paper")
 
 
 def estimator_rows(cfg: StudyConfig) -> list[Row]:
@@ -186,6 +231,47 @@ def estimator_rows(cfg: StudyConfig) -> list[Row]:
     return rows
 
 
+def _row_design(cfg: StudyConfig, row: Row, designs: dict):
+    """(design, options) of an NLPV row; raises ``JaxobsError`` when its design is missing."""
+    from jaxobs.design.nlpv_lmi import InfeasibleDesign
+
+    options = {"clip_theta": cfg.design.scheduling == "clipped"}
+    if row.key == "nlpv-paper":
+        from jaxobs.estimators.nlpv import paper_gains_design
+        from jaxobs.systems.two_link_arm import arm_nlpv
+
+        # only gains are printed (no P, M, box): nothing to verify; run, flagged, on purpose
+        return paper_gains_design(arm_nlpv(noise="shared")), {**options,
+                                                               "allow_unverified": True}
+    if row.key == "nlpv-shared":
+        key = ("nlpv", cfg.design.gain_bound if cfg.design.observer_shared == "bounded"
+               else None)
+        design, what = designs.get(key), f"Theorem 1 ({cfg.design.observer_shared}, Table 1)"
+    else:
+        design, what = designs.get(("row", row.key)), f"{row.label} design"
+    if design is None or isinstance(design, InfeasibleDesign):
+        why = f": {design}" if isinstance(design, InfeasibleDesign) else " (see Table 1)"
+        raise JaxobsError(f"no {what} to run the NLPV observer with{why}")
+    return design, options
+
+
+def theta_outside(design, y) -> dict:
+    """Share of theta(y) samples (every 10th of y (S, N+1, p)) outside ``design``'s theta box,
+    and the largest excursion relative to the box width."""
+    import jax
+
+    from jaxobs.design.polytope import outside_box
+    from jaxobs.systems.two_link_arm import arm_nlpv
+
+    if not design.theta_bounds:
+        return {"fraction": None, "reason": "the design has no theta box"}
+    box = np.array([design.theta_bounds[n] for n in design.theta_names])
+    yy = np.asarray(y)[:, ::10].reshape(-1, np.shape(y)[-1])
+    theta = np.asarray(jax.jit(jax.vmap(arm_nlpv().scheduling_from_output))(yy))
+    n_out, excursion = outside_box(theta, box)
+    return {"fraction": n_out / len(theta), "max_excursion": excursion, "samples": len(theta)}
+
+
 def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
             windows) -> tuple[dict, dict]:
     """Run one estimator row over its seeds: (Table 2 summary dict, seed single-run arrays)."""
@@ -193,7 +279,7 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
     from jaxobs.study.montecarlo import run_estimator_on_truth
 
     t0 = time.perf_counter()
-    if row.key == "nlpv-shared":  # the paper's NLPV-section noise, same seeds
+    if row.key in SHARED_ROWS:  # the paper's NLPV-section noise, same seeds
         import dataclasses
 
         shared = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario,
@@ -203,19 +289,15 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
             shared, seeds=dataclasses.replace(cfg.seeds, count=row.seeds)), scenario)
     y = truth.y[: row.seeds]
     x = truth.x[: row.seeds]
-    design = None
+    design, options = None, dict(row.options)
     if row.key.startswith("nlpv"):
-        choice = cfg.design.observer if row.key == "nlpv" else cfg.design.observer_shared
-        key = ("nlpv", cfg.design.gain_bound if choice == "bounded" else None)
-        design = designs.get(key)
-        if design is None:
-            raise JaxobsError(f"no Theorem 1 design ({choice}) to run the NLPV observer with "
-                              "(see Table 1)")
+        design, more = _row_design(cfg, row, designs)
+        options.update(more)
     name = "nlpv" if row.key.startswith("nlpv") else row.key
     if row.key.startswith("mhe"):
         name = "mhe"
     t_hat, x_hat, extra = run_estimator_on_truth(
-        name, scenario, truth.t, y, truth.u, design=design, study=cfg, **row.options)
+        name, scenario, truth.t, y, truth.u, design=design, study=cfg, **options)
     idx = np.searchsorted(np.asarray(truth.t), np.asarray(t_hat) - 1e-12)
     xt = np.asarray(x)[:, idx]
     summary = error_summary(np.asarray(t_hat), xt, np.asarray(x_hat), windows)
@@ -232,8 +314,9 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
         **extra,
     }
     if design is not None:
-        out["design"] = {"method": design.method, "gain_bound": design.gain_bound,
-                         "verified": design.verified, "max_gain": design.max_gain}
+        out["noise_maps"] = "shared" if row.key in SHARED_ROWS else cfg.scenario.noise_maps
+        out["design"] = {**extra.get("design", {}), "row_design": design.method}
+        out["theta_y_outside_box"] = theta_outside(design, y)
     single = {"t": np.asarray(t_hat), "x_hat": np.asarray(x_hat[s0]), "x": xt[s0],
               "t_truth": np.asarray(truth.t), "x_truth": np.asarray(truth.x[s0])}
     return out, single

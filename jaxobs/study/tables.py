@@ -27,7 +27,7 @@ def _fmt(v: float) -> str:
 def paper_row_key(row: dict) -> str | None:
     """Which of the paper's rows a study row corresponds to (None if the paper has none)."""
     key = row["row"]
-    if key == "nlpv-shared":  # the paper's NLPV row was run on its NLPV-section noise
+    if key in ("nlpv-shared", "nlpv-paper"):  # the paper's NLPV row: its NLPV-section noise
         return "nlpv"
     if key in PAPER_TABLE2 and key != "nlpv":
         return key
@@ -69,7 +69,53 @@ def table2_markdown(rows: list[dict], windows: list[str]) -> str:
     lines.append("Entries: mean ± std over seeds of the per-state L2-in-time error on each "
                  "window (trapezoid rule); in parentheses the paper's single-run value. Diverged "
                  "seeds are counted, never averaged in.")
+    notes = table2_notes(rows)
+    if notes:
+        lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None else f"{100 * v:.1f}%"
+
+
+def table2_notes(rows: list[dict]) -> list[str]:
+    """One line per NLPV row (its design, noise model, verdict, theta(y) against the box) and
+    the notes that the shared-noise rows and the iterated EKF need."""
+    notes = []
+    keys = {r["row"] for r in rows}
+    for r in rows:
+        d = r.get("design")
+        if r.get("status") != "ok" or not d:
+            continue
+        out = r.get("theta_y_outside_box", {})
+        tc = d.get("trajectory_check") or {}
+        verdict = ("verified on seed 0 of this truth" if d.get("verified") else
+                   "NOT verified" + (" (run explicitly unverified: "
+                                     + "; ".join(d.get("warnings", [])) + ")"
+                                     if d.get("allowed_unverified") else ""))
+        exc = out.get("max_excursion")
+        notes.append(
+            f"{r['label']}: design {d.get('row_design', d.get('method'))} (largest gain "
+            f"{d.get('max_gain', float('nan')):.3g}) solved for {d.get('noise_maps')} noise, run "
+            f"on {r.get('noise_maps')} noise; {verdict}; theta(y) outside the design's box on "
+            f"{_pct(out.get('fraction'))} of samples"
+            + ("" if exc is None else f" (largest excursion {exc:.2f} of the box width)")
+            + (f", scheduled on {r['observer']['theta']}" if "observer" in r else "")
+            + (f", certificate's trajectory check: {tc.get('theta_from')}"
+               if tc.get("theta_from") else "") + ".")
+    if keys & {"nlpv-shared", "nlpv-paper"}:
+        notes.append("Shared-noise rows: one scalar noise enters the state through E = 1_4 and "
+                     "the output through D = 1_2; with L0 D = E (the own solve: |E - L0 D| ~ 0; "
+                     "the printed gains: L0 D ~ E) the noise cancels in the error equation, so "
+                     "the error is the decay of the initial error (the same as on a noise-free "
+                     "truth), not noise attenuation, and it does not compare with the rows on "
+                     "separate noise.")
+    if "iekf" in keys:
+        notes.append("Iterated EKF: the output is linear (y = C x), so each Gauss-Newton "
+                     "iteration of the update returns the EKF's update: it equals the EKF by "
+                     "construction.")
+    return notes
 
 
 def table2_csv(rows: list[dict], windows: list[str]) -> str:
