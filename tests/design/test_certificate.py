@@ -77,3 +77,43 @@ def test_non_positive_P_fails_structure(bounded_design, arm_inputs):
     rep = check_certificate(bounded_design.replace(P=P), arm_inputs.embedding,
                             trajectory=arm_inputs.check_states)
     assert not rep["structure"]["ok"] and not rep["verified"]
+
+
+def test_a_block_at_plus_1e7_of_its_norm_is_not_verified(bounded_design, arm_inputs):
+    """The strict check: lambda_max = +1e-7 ||B|| at the worst vertex (the old tolerance)."""
+    from jaxobs.design.certificate import lmi_blocks
+    from jaxobs.design.polytope import vertices
+
+    d = bounded_design
+    verts = vertices(np.array([d.theta_bounds[n] for n in d.theta_names]))
+
+    def worst(sigma):
+        eig = np.linalg.eigvalsh(lmi_blocks(d.replace(sigma=sigma), arm_inputs.embedding, verts))
+        return (eig[:, -1] / np.abs(eig).max(axis=1)).max()
+
+    lo, hi = d.sigma, d.sigma + 1.0  # raise sigma until the worst block is +1e-7 ||B||
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if worst(mid) < 1e-7 else (lo, mid)
+    bad = d.replace(sigma=hi)
+    assert 0.9e-7 < worst(hi) < 1.1e-7
+    rep = check_certificate(bad, arm_inputs.embedding, trajectory=arm_inputs.check_trajectory)
+    assert not rep["vertices"]["ok"] and not rep["verified"]
+    assert rep["structure"]["ok"] and rep["consistency"]["ok"]
+
+
+def test_the_trajectory_check_schedules_on_theta_of_y(bounded_design, arm_inputs):
+    """theta(y) of separate-noise measurements leaves the printed box (theta1 reaches -1):
+    refused beyond the box tolerance; theta(x) of the same states stays inside it."""
+    from jaxobs.simulate import paper_scenario, simulate
+
+    tr = simulate(paper_scenario(noise_maps="separate", t_final=5.0), 1)
+    x, y = np.asarray(tr.x), np.asarray(tr.y)
+    by_y = check_certificate(bounded_design, arm_inputs.embedding, trajectory=(x, y))["trajectory"]
+    assert by_y["theta_from"].startswith("theta(y)") and not by_y["ok"]
+    assert by_y["max_excursion"] > 0.1 and "leaves the box" in by_y["reason"]
+    by_x = check_certificate(bounded_design, arm_inputs.embedding, trajectory=x)["trajectory"]
+    assert by_x["theta_from"].startswith("theta(x)") and by_x["max_excursion"] < 0.01
+    loose = check_certificate(bounded_design, arm_inputs.embedding, trajectory=(x, y),
+                              box_tolerance=10.0)["trajectory"]
+    assert loose["max_excursion"] == by_y["max_excursion"] and "reason" not in loose

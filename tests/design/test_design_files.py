@@ -32,3 +32,18 @@ def test_design_without_nonlinearity_round_trip(bounded_design, tmp_path):
     save_design(d0, path)
     d = load_design(path)
     assert d.gamma.shape == (0, 4) and d.M.shape == (0, 0)
+
+
+def test_the_file_records_its_noise_maps_and_they_must_match_E_and_D(bounded_design, tmp_path):
+    import pytest
+
+    from jaxobs import JaxobsError
+
+    path = tmp_path / "design.json"
+    save_design(bounded_design, path)
+    raw = json.loads(path.read_text())
+    assert raw["noise_maps"] == "shared" and np.shape(raw["E"]) == (4, 1)
+    path.write_text(json.dumps(dict(raw, noise_maps="separate")))
+    with pytest.raises(JaxobsError, match="'noise_maps' says 'separate' but E, D are the "
+                                          "'shared'"):
+        load_design(path)

@@ -45,7 +45,8 @@ def test_unstable_gain_diverges_and_is_counted():
     sc = paper_scenario(noise_maps="shared", t_final=3.0)
     tr = simulate(sc, 3)
     t_hat, x_hat, extra = MC.run_estimator_on_truth("nlpv", sc, tr.t, tr.y, tr.u,
-                                                    design=unstable_design(), solver="heun")
+                                                    design=unstable_design(), solver="heun",
+                                                    allow_unverified=True)
     summary = error_summary(t_hat, np.asarray(tr.x), x_hat, windows=((0.0, 3.0),))
     assert summary["diverged"] == 3 and summary["diverged_seeds"] == [0, 1, 2]
     assert np.all(np.isnan(summary["windows"]["0-3"]["median"]))
@@ -97,14 +98,76 @@ def test_cli_nlpv_with_a_design_file_and_bad_input(tmp_path, capsys):
     save_design(unstable_design(), design)
     out = tmp_path / "mc.json"
     rc = main(["montecarlo", "--estimator", "nlpv", "--seeds", "2", "--t-final", "2",
-               "--design", str(design), "--solver", "heun", "--out", str(out)])
+               "--design", str(design), "--solver", "heun", "--noise-maps", "shared",
+               "--allow-unverified-design", "--out", str(out)])
     assert rc == 0
     data = json.loads(out.read_text())
     assert data["diverged"] == 2 and data["noise_maps"] == "shared"
-    assert data["design"]["source"] == str(design)
+    assert data["design"]["source"] == str(design) and data["design"]["allowed_unverified"]
     assert main(["montecarlo", "--estimator", "nlpv", "--seeds", "2", "--design",
                  str(tmp_path / "missing.json"), "--out", str(out)]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert main(["montecarlo", "--estimator", "ekf", "--seeds", "0", "--out", str(out)]) == 2
     assert main(["montecarlo", "--estimator", "ekf", "--noise", "none", "--out",
                  str(out)]) == 2
+
+
+# ------------------------------------------------------ designs re-verified where they run
+
+
+@pytest.fixture(scope="module")
+def separate_design():
+    """Theorem 1, K = 100, solved for the separate noise maps (clipped theta(y))."""
+    return MC.default_design(kind="theorem1")
+
+
+def test_a_design_is_refused_for_other_noise_maps_unless_allowed(tmp_path, capsys,
+                                                                 separate_design):
+    path, out = tmp_path / "d.json", tmp_path / "mc.json"
+    save_design(separate_design, path)
+    args = ["montecarlo", "--estimator", "nlpv", "--seeds", "2", "--t-final", "2", "--design",
+            str(path), "--out", str(out)]
+    assert main(args) == 0
+    data = json.loads(out.read_text())
+    rec = data["design"]
+    assert data["noise_maps"] == rec["noise_maps"] == "separate" and rec["verified"]
+    assert rec["trajectory_check"]["theta_from"].startswith("theta(y)") and not rec["warnings"]
+    capsys.readouterr()
+    assert main(args + ["--noise-maps", "shared"]) == 2
+    err = capsys.readouterr().err
+    assert "noise maps 'separate', the run's truth has 'shared'" in err and "refused" in err
+    shared = paper_scenario(noise_maps="shared", t_final=1.0)
+    emb = arm_nlpv(noise="shared")
+    design, rec = MC.verify_design_for_run(separate_design, emb, shared, allow_unverified=True)
+    assert rec["allowed_unverified"] and not design.verified and "noise maps" in rec["warnings"][0]
+
+
+def test_edited_design_files_are_re_verified(separate_design):
+    from jaxobs.design.io import design_from_json
+
+    sc = paper_scenario(t_final=1.0)
+    emb = MC.embedding_for(sc.system, clip_box=[separate_design.theta_bounds[n]
+                                                for n in separate_design.theta_names])
+    good = separate_design.to_json()
+    big = json.loads(json.dumps(good))
+    big["L"][0][2][0] = 1e100  # "verified": true stays in the file
+    neg = separate_design.replace(P=-separate_design.P).to_json()
+    for data, words in ((big, "consistency"), (neg, "structure"),
+                        (dict(good, system="pendulum"), "system 'pendulum'")):
+        with pytest.raises(JaxobsError, match=words):
+            MC.verify_design_for_run(design_from_json(data), emb, sc)
+    # a file saying "verified": false is re-checked: the verdict replaces it
+    design, rec = MC.verify_design_for_run(design_from_json(dict(good, verified=False)), emb, sc)
+    assert design.verified and rec["verified"] and not rec["file_verified"]
+
+
+def test_mhe_weighting_recorded_and_a_too_long_horizon_refused_before_work(tmp_path, capsys):
+    out = tmp_path / "mc.json"
+    assert main(["montecarlo", "--estimator", "mhe", "--seeds", "1", "--t-final", "0.3",
+                 "--out", str(out)]) == 2
+    assert "--horizon: a window of 10 steps" in capsys.readouterr().err
+    sc = paper_scenario(t_final=1.0)
+    t = np.linspace(0.0, 1.0, 1001)
+    for weighting in ("paper", None):
+        prep = MC.prepare_estimator("mhe", sc, t, chunk=1, weighting=weighting, horizon=5)
+        assert prep.extra["mhe"]["weighting"] == (weighting or "noise-model")
