@@ -19,7 +19,7 @@ import sys
 
 from jaxobs._validation import JaxobsError
 
-METHODS = ("nlpv", "dmvt", "qlpv")
+METHODS = ("nlpv", "dmvt", "qlpv", "h2")
 
 
 def add_arguments(p):
@@ -27,9 +27,12 @@ def add_arguments(p):
 
     p.add_argument("--method", default="nlpv", choices=METHODS,
                    help="nlpv: Theorem 1 (default); dmvt: convex-embedding baseline; "
-                        "qlpv: polytopic quasi-LPV baseline (1024 vertices)")
-    p.add_argument("--sigma", type=float, default=DEFAULT_SIGMA,
-                   help=f"decay rate sigma (default {DEFAULT_SIGMA:g}; the paper prints none)")
+                        "qlpv: polytopic quasi-LPV baseline (1024 vertices); h2: the H2 "
+                        "(error-covariance) variant with the DMVT treatment and noise-intensity "
+                        "weights (jaxobs.design.h2; --sigma is its decay rate, default 0)")
+    p.add_argument("--sigma", type=float, default=None,
+                   help=f"decay rate sigma (default {DEFAULT_SIGMA:g}, h2: 0; the paper prints "
+                        "none)")
     p.add_argument("--gain-bound", type=float, default=None, metavar="K",
                    help="guarantee every |entry| of every L_j <= K (P >= I); default: none, "
                         "Theorem 1 as printed")
@@ -101,12 +104,22 @@ def _design(args, inputs, gain_bound, **extra):
                   trajectory=inputs.check_trajectory, n_random=args.n_random,
                   synthesis={"bounds_sources": inputs.sources,
                              "state_bounds": inputs.state_bounds}, **extra)
-    if args.method in ("nlpv", "dmvt"):  # checked as run: theta(y) clipped into the box
+    if args.method in ("nlpv", "dmvt", "h2"):  # checked as run: theta(y) clipped into the box
         from jaxobs.study.montecarlo import clip_scheduling
 
         emb = clip_scheduling(inputs.embedding, [inputs.theta_bounds[n]
                                                  for n in inputs.embedding.theta_names])
         common["synthesis"]["scheduling"] = "theta(y) clipped into theta_bounds"
+    if args.method == "h2":
+        from jaxobs.design.h2 import design_h2, noise_intensity_weights
+        from jaxobs.simulate import paper_scenario
+
+        common.pop("gain_bound")
+        common.pop("gain_norm")
+        common["sigma"] = 0.0 if args.sigma_given is None else args.sigma_given
+        nw = noise_intensity_weights(paper_scenario(noise_maps=inputs.noise_maps))
+        return design_h2(emb, inputs.theta_bounds, treatment="dmvt",
+                         jacobian_bounds=inputs.jacobian, noise_weights=nw, **common)
     if args.method == "nlpv":
         return design_nlpv(emb, inputs.theta_bounds, inputs.gamma, **common)
     if args.method == "dmvt":
@@ -119,6 +132,7 @@ def run(args) -> int:
     from jaxobs._validation import check_positive
     from jaxobs.commands._common import check_writable
     from jaxobs.design.io import save_design, write_json_atomic
+    from jaxobs.design.nlpv_lmi import DEFAULT_SIGMA
     from jaxobs.design.table1 import (
         design_summary,
         table1,
@@ -126,13 +140,24 @@ def run(args) -> int:
         tradeoff_rows,
     )
 
-    check_positive("--sigma", args.sigma)
+    args.sigma_given = args.sigma
+    if args.sigma is None:
+        args.sigma = DEFAULT_SIGMA
+    elif args.method == "h2":
+        if args.sigma < 0:
+            raise JaxobsError(f"--sigma: expected a non-negative number, got {args.sigma:g}")
+    else:
+        check_positive("--sigma", args.sigma)
     if args.gain_bound is not None:
         check_positive("--gain-bound", args.gain_bound)
     if args.n_random < 10_000:
         raise JaxobsError(f"--n-random: expected at least 10000, got {args.n_random}")
     if args.table1 and args.sweep is not None:
         raise JaxobsError("--table1, --sweep: choose one")
+    if args.method == "h2" and args.sweep is not None:
+        raise JaxobsError("--sweep: sweeps gain bounds; the h2 method has none")
+    if args.method == "h2" and args.gain_bound is not None:
+        raise JaxobsError("--gain-bound: the h2 method has no gain bound")
     out = check_writable(args.out) if args.out else None
     sweep = _sweep_bounds(args.sweep) if args.sweep is not None else None
     inputs = _inputs(args)

@@ -260,18 +260,21 @@ def _trajectory_check(design: Design, embedding, trajectory, box, tol,
     stride = max(1, -(-len(x) // MAX_TRAJECTORY_POINTS))
     x = x[::stride]
     xj = jnp.asarray(x)
-    if outputs is not None:
+    theta_of_y = getattr(embedding, "scheduling_from_output", None)
+    if outputs is not None and theta_of_y is not None:
         y = np.asarray(outputs, dtype=float)
         y = y.reshape(-1, y.shape[-1])
         if y.shape[1] != design.n_outputs or len(y[::stride]) != len(x):
             raise JaxobsError(f"trajectory: measurements expected shape (..., "
                               f"{design.n_outputs}) matching the states, got "
                               f"{np.shape(outputs)}")
-        theta = np.asarray(jax.vmap(embedding.scheduling_from_output)(jnp.asarray(y[::stride])))
+        theta = np.asarray(jax.vmap(theta_of_y)(jnp.asarray(y[::stride])))
         source = "theta(y) of the noisy measurements (what the observer schedules on)"
     else:
         theta = np.asarray(jax.vmap(embedding.scheduling)(xj))
-        source = "theta(x) of the states"
+        source = "theta(x) of the states" + (
+            "" if outputs is None else " (the embedding has no theta(y): its parameters "
+            "need unmeasured states)")
     H = None
     if design.method in _JACOBIAN_METHODS:
         H = np.asarray(jax.vmap(jax.jacfwd(embedding.nonlinearity))(xj))

@@ -246,6 +246,10 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
                      ("ekf.p0", cfg.ekf.p0)):
         if not val > 0:
             raise JaxobsError(f"{src}: key {key!r} expected a positive number, got {val}")
+    for key in ("arrival_weight", "process_weight", "measurement_weight", "prior_weight"):
+        if not getattr(cfg.mhe, key) > 0:
+            raise JaxobsError(f"{src}: key 'mhe.{key}' expected a positive number, got "
+                              f"{getattr(cfg.mhe, key)}")
     for i, mdt in enumerate(cfg.mhe.dts):
         ratio = mdt / sc.dt
         if mdt <= 0 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):

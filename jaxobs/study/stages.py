@@ -205,7 +205,7 @@ class Row(NamedTuple):
 ROW_LABELS = {
     "nlpv": "NLPV observer, Theorem 1",
     "nlpv-dmvt": "NLPV observer, DMVT design",
-    "nlpv-h2": "NLPV observer, H2 design (beyond the paper)",
+    "nlpv-h2": "NLPV observer, H2 design (DMVT treatment, noise-intensity weights)",
     "nlpv-shared": "NLPV observer, shared noise, own Theorem 1 solve as printed",
     "nlpv-paper": "NLPV observer, shared noise, the paper's printed gains",
     "ekf": "EKF (continuous-time)",
@@ -220,9 +220,15 @@ SHARED_ROWS = ("nlpv-shared", "nlpv-paper")
 def estimator_rows(cfg: StudyConfig) -> list[Row]:
     """The rows ``cfg.estimators`` asks for; "mhe" expands to one row per ``cfg.mhe.dts``."""
     rows = []
+    d = cfg.design
+    k = f"K = {d.gain_bound:g}, " if d.observer == "bounded" else "as printed, "
+    settings = {"nlpv": f" ({k}sigma = {d.sigma:g})",
+                "nlpv-dmvt": f" (K = {d.gain_bound:g}, sigma = {d.sigma:g})",
+                "nlpv-h2": ""}
     for name in cfg.estimators:
         if name != "mhe":
-            rows.append(Row(name, ROW_LABELS[name], cfg.seeds.count, {}))
+            rows.append(Row(name, ROW_LABELS[name] + settings.get(name, ""), cfg.seeds.count,
+                            {}))
             continue
         for mdt in cfg.mhe.dts:
             fine = abs(mdt - cfg.scenario.dt) < 1e-12
