@@ -4,7 +4,8 @@
     design_dmvt(embedding, theta_bounds, jacobian_bounds, *, sigma, gain_bound=None, ...)
     design_quasi_lpv(quasi_lpv_embedding, rho_bounds, *, sigma, gain_bound=None, ...)
     gain_tradeoff(embedding, theta_bounds, gamma, *, gain_bounds=..., sigma, ...)
-    check_certificate(design, embedding, *, trajectory, n_random=10_000) -> report dict
+    design_h2(embedding, theta_bounds, gamma, *, treatment="young"|"dmvt", ...)  (H2 variant)
+    check_certificate(design, embedding, *, trajectory=(x, y), n_random=10_000) -> report dict
     arm_design_inputs(bounds=None) -> ArmDesignInputs (the arm's bounds, Gamma, trajectory)
     table1(inputs=None, *, sigma, gain_bound=100) -> (rows, markdown); table1_rows, table1_markdown
 
@@ -17,6 +18,8 @@ import importlib
 
 _EXPORTS = {
     "Design": "io", "load_design": "io", "save_design": "io", "design_from_json": "io",
+    "noise_maps_name": "io", "design_h2": "h2", "noise_intensity_weights": "h2",
+    "absorb_excess": "certificate",
     "design_nlpv": "nlpv_lmi", "gain_tradeoff": "nlpv_lmi", "InfeasibleDesign": "nlpv_lmi",
     "TradeoffPoint": "nlpv_lmi", "solve_vertex_lmi": "nlpv_lmi", "DEFAULT_SIGMA": "nlpv_lmi",
     "design_dmvt": "baselines", "design_quasi_lpv": "baselines",

@@ -79,10 +79,8 @@ def h2_blocks(design: Design, F: np.ndarray, G: np.ndarray | None, theta: np.nda
     top = PF + np.swapaxes(PF, 1, 2) + design.sigma * P + Qz
     m = 0 if G is None else G.shape[2]
     b1 = np.zeros((len(theta), n + m, n + m))
-    b1[:, :n, :n] = top
+    b1[:, :n, :n] = top + (design.gamma.T @ M @ design.gamma if m else 0.0)
     if m:
-        top += design.gamma.T @ M @ design.gamma
-        b1[:, :n, :n] = top
         PG = P @ G
         b1[:, :n, n:] = PG
         b1[:, n:, :n] = np.swapaxes(PG, 1, 2)
@@ -163,7 +161,6 @@ def design_h2(
     E=None,
     D=None,
     trajectory=None,
-    measurements=None,
     n_random: int = 10_000,
     check: bool = True,
     notes: str = "",
@@ -175,7 +172,8 @@ def design_h2(
     treatment "young": Theorem 1's Gamma / M bound of the nonlinearity (needs gamma (m, n));
     "dmvt": the Jacobian box (needs jacobian_bounds (lower, upper)). error_weight (n,),
     noise_weights (q,) (standard deviations; ``noise_intensity_weights``), default ones;
-    sigma >= 0 a decay rate kept in block 1. Other arguments as ``design_nlpv``.
+    sigma >= 0 a decay rate kept in block 1; trajectory: states, or (states, measurements) to
+    check theta(y). Other arguments as ``design_nlpv``.
     """
     if treatment not in ("young", "dmvt"):
         raise JaxobsError(f"treatment: expected 'young' or 'dmvt', got {treatment!r}")
