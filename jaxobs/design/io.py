@@ -118,11 +118,31 @@ class Design:
         return out
 
 
+def same_noise_model(E1, D1, E2, D2) -> bool:
+    """Whether (E1, D1) and (E2, D2) are the same noise channels, each up to a positive scale
+    (a design solved with normalised noise, E sqrt(Sigma), is one for E)."""
+    A = np.vstack([np.asarray(E1, dtype=float), np.asarray(D1, dtype=float)])
+    B = np.vstack([np.asarray(E2, dtype=float), np.asarray(D2, dtype=float)])
+    if A.shape != B.shape:
+        return False
+    for a, b in zip(A.T, B.T, strict=True):
+        nb = float(b @ b)
+        c = float(a @ b) / nb if nb > 0 else 0.0
+        if (nb > 0 and c <= 0) or not np.allclose(a, c * b, rtol=1e-9, atol=1e-12):
+            return False
+    return True
+
+
 def noise_maps_name(E, D) -> str:
     """"shared" for E = 1_n, D = 1_p (one scalar noise), "separate" for E = [I_n 0],
-    D = [0 I_p] (process and measurement noise apart), else "custom"."""
+    D = [0 I_p] (process and measurement noise apart), each channel up to a positive scale;
+    else "custom"."""
     E, D = np.asarray(E, dtype=float), np.asarray(D, dtype=float)
     n, p = E.shape[0], D.shape[0]
+    if E.ndim == 2 and D.ndim == 2 and E.shape[1] == D.shape[1]:
+        scale = np.abs(np.vstack([E, D])).max(axis=0)
+        scale[scale == 0] = 1.0
+        E, D = E / scale, D / scale
     if E.shape == (n, 1) and D.shape == (p, 1) and np.all(E == 1) and np.all(D == 1):
         return "shared"
     sep_e = np.hstack([np.eye(n), np.zeros((n, p))])

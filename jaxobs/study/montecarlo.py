@@ -251,14 +251,15 @@ def default_design(embedding=None, *, noise_maps: str = "separate",
 def verify_design_for_run(design, embedding, scenario, *, allow_unverified: bool = False,
                           flag: str = "allow_unverified=True"):
     """Re-check ``design`` where it is used: the certificate on seed 0 of ``scenario`` (theta(y)
-    from its noisy measurements), the system and the noise maps of the run's truth.
+    from its noisy measurements), the system and the noise maps of the run's truth (each
+    channel up to a positive scale).
 
     The verdict replaces ``design.verified``. A design that is unverified, solved for another
     system or for other noise maps is refused (``JaxobsError``) unless ``allow_unverified``;
     then every problem is returned as a warning. Returns (design, record for the results).
     """
     from jaxobs.design.certificate import check_certificate
-    from jaxobs.design.io import noise_maps_name
+    from jaxobs.design.io import noise_maps_name, same_noise_model
     from jaxobs.simulate import simulate
 
     system = scenario.system
@@ -266,10 +267,7 @@ def verify_design_for_run(design, embedding, scenario, *, allow_unverified: bool
     if design.system != system.name:
         problems.append(f"solved for system {design.system!r}, the run's is {system.name!r}")
     run_maps = noise_maps_name(system.E, system.D)
-    E, D = np.asarray(system.E), np.asarray(system.D)
-    same = (np.shape(design.E) == E.shape and np.shape(design.D) == D.shape
-            and np.allclose(design.E, E) and np.allclose(design.D, D))
-    if not same:
+    if not same_noise_model(design.E, design.D, system.E, system.D):
         problems.append(f"solved for noise maps {design.noise_maps!r}, the run's truth has "
                         f"{run_maps!r}")
     report = None
