@@ -249,7 +249,7 @@ def default_design(embedding=None, *, noise_maps: str = "separate",
 
 
 def verify_design_for_run(design, embedding, scenario, *, allow_unverified: bool = False,
-                          flag: str = "allow_unverified=True"):
+                          flag: str = "--allow-unverified-design, or allow_unverified=True"):
     """Re-check ``design`` where it is used: the certificate on seed 0 of ``scenario`` (theta(y)
     from its noisy measurements), the system and the noise maps of the run's truth (each
     channel up to a positive scale).

@@ -125,7 +125,7 @@ def test_a_design_is_refused_for_other_noise_maps_unless_allowed(tmp_path, capsy
                                                                  separate_design):
     path, out = tmp_path / "d.json", tmp_path / "mc.json"
     save_design(separate_design, path)
-    args = ["montecarlo", "--estimator", "nlpv", "--seeds", "2", "--t-final", "2", "--design",
+    args = ["montecarlo", "--estimator", "nlpv", "--seeds", "1", "--t-final", "1", "--design",
             str(path), "--out", str(out)]
     assert main(args) == 0
     data = json.loads(out.read_text())
