@@ -17,8 +17,8 @@ def add_scenario_arguments(p: argparse.ArgumentParser, *, noise_choices=("paper"
     p.add_argument("--noise", default="paper",
                    help=f"noise convention: {', '.join(noise_choices)} (default paper)")
     p.add_argument("--noise-maps", default="separate", choices=("separate", "shared"),
-                   help="separate process/measurement noise (EKF section) or one shared scalar "
-                        "(NLPV section)")
+                   help="separate process/measurement noise (EKF section; default, for every "
+                        "estimator) or one shared scalar (NLPV section)")
     p.add_argument("--variance", type=float, default=0.1, help="noise variance (default 0.1)")
 
 
