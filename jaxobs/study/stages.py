@@ -319,8 +319,8 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
         "seconds": seconds, "ns_per_seed_step": seconds / (row.seeds * max(steps, 1)) * 1e9,
         **extra,
     }
+    out["noise_maps"] = "shared" if row.key in SHARED_ROWS else cfg.scenario.noise_maps
     if design is not None:
-        out["noise_maps"] = "shared" if row.key in SHARED_ROWS else cfg.scenario.noise_maps
         out["design"] = {**extra.get("design", {}), "row_design": design.method}
         out["theta_y_outside_box"] = theta_outside(design, y)
     single = {"t": np.asarray(t_hat), "x_hat": np.asarray(x_hat[s0]), "x": xt[s0],
