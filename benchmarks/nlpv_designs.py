@@ -24,7 +24,8 @@ from jaxobs.design.nlpv_lmi import InfeasibleDesign, design_nlpv
 from jaxobs.design.polytope import gamma_from_jacobian_bounds, hull_with_point, jacobian_bounds
 from jaxobs.metrics import error_summary
 from jaxobs.simulate import paper_scenario, simulate
-from jaxobs.study.montecarlo import clip_scheduling, run_estimator_on_truth
+from jaxobs.study.designs import clip_scheduling
+from jaxobs.study.montecarlo import run_estimator_on_truth
 
 TRAIN, HELD_OUT = np.arange(8), np.arange(100, 116)
 

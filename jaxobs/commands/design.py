@@ -105,7 +105,7 @@ def _design(args, inputs, gain_bound, **extra):
                   synthesis={"bounds_sources": inputs.sources,
                              "state_bounds": inputs.state_bounds}, **extra)
     if args.method in ("nlpv", "dmvt", "h2"):  # checked as run: theta(y) clipped into the box
-        from jaxobs.study.montecarlo import clip_scheduling
+        from jaxobs.study.designs import clip_scheduling
 
         emb = clip_scheduling(inputs.embedding, [inputs.theta_bounds[n]
                                                  for n in inputs.embedding.theta_names])

@@ -70,12 +70,8 @@ class _Progress:
 def run(args) -> int:
     from jaxobs._validation import JaxobsError, check_positive
     from jaxobs.design.io import load_design, write_json_atomic
-    from jaxobs.study.montecarlo import (
-        DEFAULT_DESIGN_LABEL,
-        check_mhe_horizon,
-        default_design,
-        montecarlo,
-    )
+    from jaxobs.study.designs import DEFAULT_DESIGN_LABEL, default_design
+    from jaxobs.study.montecarlo import check_mhe_horizon, montecarlo
 
     out = check_writable(args.out)
     if args.chunk < 1:

@@ -86,7 +86,7 @@ def row_designs(cfg: StudyConfig, inputs: DesignInputs, scenario, rows) -> dict:
     its ``InfeasibleDesign``}."""
     from jaxobs.design.defaults import arm_design_inputs
     from jaxobs.design.nlpv_lmi import InfeasibleDesign
-    from jaxobs.study.montecarlo import default_design
+    from jaxobs.study.designs import default_design
 
     wanted = [r.key for r in rows if r.key in ROW_DESIGNS]
     if not wanted:
