@@ -18,6 +18,7 @@ the chunking. Divergence (a seed whose estimate holds NaN or inf) is counted by
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -27,6 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxobs._validation import JaxobsError, check_choice, steps_for
+from jaxobs.study.designs import (  # noqa: F401  (kept importable from here)
+    default_design,
+    embedding_for,
+    verify_design_for_run,
+)
 
 #: Default seeds per chunk: memory stays bounded (truth and estimates of 500 seeds x 15000 steps
 #: are ~0.6 GB) and the batch is large enough for the per-step overhead of the Runge-Kutta paths
@@ -149,55 +155,35 @@ def _no_options(unused: dict, name: str) -> None:
         raise JaxobsError(f"{name}: unknown option(s) {', '.join(sorted(unused))}")
 
 
-def embedding_for(system):
-    """The NLPV embedding of a known system (the two-link arm) with the same noise maps."""
-    from jaxobs.systems.two_link_arm import arm_nlpv
-
-    if system.name != "two_link_arm":
-        raise JaxobsError(f"system {system.name!r}: no NLPV embedding is known for it; pass "
-                          "embedding= to the nlpv estimator")
-    E = np.asarray(system.E)
-    noise = "shared" if E.shape[1] == 1 else "separate"
-    emb = arm_nlpv(noise=noise)
-    if not np.allclose(np.asarray(emb.system.C), np.asarray(system.C)):
-        raise JaxobsError("system: its C differs from the arm's; pass embedding=")
-    return emb
-
-
-def default_design(embedding=None, *, gain_bound: float = 100.0):
-    """The design the nlpv estimator runs when none is given: Theorem 1 with every gain entry
-    bounded by ``gain_bound`` (``jaxobs.design.nlpv_lmi.design_nlpv``, the paper's theta bounds
-    and Gamma from ``jaxobs.design.defaults``), for the arm."""
-    from jaxobs.design.defaults import arm_design_inputs
-    from jaxobs.design.nlpv_lmi import design_nlpv
-
-    a = arm_design_inputs()
-    emb = a.embedding if embedding is None else embedding
-    return design_nlpv(emb, a.theta_bounds, a.gamma, gain_bound=gain_bound,
-                       trajectory=a.check_states)
-
-
 def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
                   solver: str = "tsit5", substeps: int = 1, scheduling: str = "propagated",
-                  embedding=None, **unused):
+                  embedding=None, allow_unverified: bool = False, clip_theta: bool = True,
+                  **unused):
     from jaxobs.estimators import nlpv as NL
 
     _no_options(unused, "nlpv")
     if design is None:
         raise JaxobsError("nlpv: a design is required (jaxobs.design.io.load_design, or "
                           "study.montecarlo.default_design())")
-    emb = embedding_for(scenario.system) if embedding is None else embedding
+    clip = None
+    if clip_theta and design.theta_bounds and embedding is None:
+        clip = np.array([design.theta_bounds[n] for n in design.theta_names])
+    emb = embedding_for(scenario.system, clip_box=clip) if embedding is None else embedding
+    design, record = verify_design_for_run(design, emb, scenario,
+                                           allow_unverified=allow_unverified)
+    if record["warnings"]:
+        print(f"jaxobs: warning: running an unchecked design: {'; '.join(record['warnings'])}",
+              file=sys.stderr)
     cfg = NL.nlpv_config(scenario.dt, solver=solver, substeps=substeps, scheduling=scheduling)
     use_input = _uses_input(u)
     est = NL.nlpv_observer_seeds_last(emb, design, cfg, use_input=use_input)
     run, comp = compiled_runner(est, t, u if use_input else None, chunk,
                                 scenario.system.n_outputs)
     extra = {"observer": {"solver": solver, "substeps": substeps, "scheduling": scheduling,
+                          "theta": ("theta(y) clipped into the design's box" if clip is not None
+                                    else "theta(y)" if embedding is None else "given embedding"),
                           "injection": "backward Euler"},
-             "design": {"method": design.method, "status": design.status,
-                        "gain_bound": design.gain_bound, "max_gain": design.max_gain,
-                        "verified": design.verified},
-             "compile_seconds": comp}
+             "design": record, "compile_seconds": comp}
     return Prepared(lambda y: (t, run(y)), extra)
 
 
@@ -273,11 +259,12 @@ def montecarlo(
     """Simulate ``seeds`` seeds, run ``estimator`` on them, and summarize: the JSON fields.
 
     The scenario is ``scenario`` or ``paper_scenario(noise, dt, t_final, noise_maps, variance)``
-    with noise maps "shared" for nlpv (the paper's NLPV section) and "separate" otherwise (its
-    EKF section) unless given. Seeds are simulated and estimated ``chunk`` at a time (memory and
-    progress; the numbers do not depend on it). Returns {estimator, seeds, dt, t_final, noise,
-    noise_maps, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
-    wall_seconds, ns_per_seed_step (estimator time only, compilation excluded), ...}.
+    with noise maps "separate" (process and measurement noise apart, the paper's EKF section)
+    for every estimator unless given. Seeds are simulated and estimated ``chunk`` at a time
+    (memory and progress; the numbers do not depend on it). Returns {estimator, seeds, dt,
+    t_final, noise, noise_maps, windows {label: {mean, std, median (n,), ...}}, diverged,
+    diverged_seeds, wall_seconds, ns_per_seed_step (estimator time only, compilation
+    excluded), ...}.
     """
     from jaxobs.metrics import error_summary, seed_statistics, window_label
     from jaxobs.simulate import paper_scenario, simulate
@@ -289,8 +276,8 @@ def montecarlo(
     if int(chunk) != chunk or chunk < 1:
         raise JaxobsError(f"chunk: expected a positive integer, got {chunk!r}")
     if scenario is None:
-        if noise_maps is None:
-            noise_maps = "shared" if estimator == "nlpv" else "separate"
+        if noise_maps is None:  # one truth for every estimator (the design must match it)
+            noise_maps = "separate"
         scenario = paper_scenario(noise=noise, dt=dt, t_final=t_final, noise_maps=noise_maps,
                                   variance=variance)
     n_steps = steps_for(scenario.dt, scenario.t_final)
@@ -396,19 +383,41 @@ def mhe_config_for(study=None, *, mhe_dt: float = 0.05, horizon: int | None = No
     return MHEConfig(mhe_dt=mhe_dt, horizon=10 if horizon is None else horizon, **kw)
 
 
+#: MHE weightings: the scenario's noise model (default everywhere) or the paper's printed weights.
+MHE_WEIGHTINGS = ("noise-model", "paper")
+
+
+def check_mhe_horizon(horizon: int, mhe_dt: float, dt: float, t_final: float, *,
+                      names=("horizon", "mhe_dt")) -> None:
+    """Raise unless a window of ``horizon`` MHE steps of ``mhe_dt`` fits the data (0..t_final)."""
+    samples = int(np.floor(t_final / mhe_dt + 1e-9)) + 1
+    if int(horizon) != horizon or horizon < 1:
+        raise JaxobsError(f"{names[0]}: expected a positive integer, got {horizon!r}")
+    if horizon + 1 > samples:
+        raise JaxobsError(f"{names[0]}: a window of {horizon} steps of {names[1]} = {mhe_dt:g} s "
+                          f"needs {horizon + 1} samples, the data (t_final {t_final:g} s) has "
+                          f"{samples}")
+
+
 def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                 mhe_dt: float = 0.05, horizon: int | None = None, **options):
+                 mhe_dt: float = 0.05, horizon: int | None = None,
+                 weighting: str | None = None, **options):
     from jaxobs.estimators.mhe import (
         convergence_statistics,
         mhe_sample_indices,
         run_mhe_batched,
     )
 
-    if study is not None and study.mhe.weighting == "noise-model":
+    if weighting is None:
+        weighting = study.mhe.weighting if study is not None else "noise-model"
+    check_choice("weighting", weighting, MHE_WEIGHTINGS)
+    if horizon is None:
+        horizon = study.mhe.horizon if study is not None else 10
+    check_mhe_horizon(horizon, mhe_dt, scenario.dt, scenario.t_final)
+    if weighting == "noise-model":
         from jaxobs.estimators.mhe import noise_model_config
 
-        config = noise_model_config(scenario, mhe_dt, horizon=horizon or study.mhe.horizon,
-                                    **options)
+        config = noise_model_config(scenario, mhe_dt, horizon=horizon, **options)
     else:
         config = mhe_config_for(study, mhe_dt=mhe_dt, horizon=horizon, **options)
     t_np = np.asarray(t)
@@ -416,7 +425,7 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
     u_arg = None if not _uses_input(u) else jnp.asarray(u)
     run_jit = jax.jit(lambda yy: run_mhe_batched(config, scenario.system, yy, t_np, u_arg))
     diags = []
-    extra = {"mhe": {"mhe_dt": config.mhe_dt, "horizon": config.horizon,
+    extra = {"mhe": {"weighting": weighting, "mhe_dt": config.mhe_dt, "horizon": config.horizon,
                      "solver": config.solver, "max_iters": config.max_iters, "tol": config.tol,
                      "discretisation": config.discretisation, "arrival": config.arrival,
                      "weights": {k: np.asarray(v).tolist()
