@@ -18,6 +18,7 @@ COMMANDS = (
     ("montecarlo", "montecarlo"),
     ("reproduce", "reproduce"),
     ("tune-mhe", "tune_mhe"),
+    ("estimate", "estimate"),
 )
 
 

@@ -65,8 +65,10 @@ def _uses_input(u) -> bool:
     return u is not None and bool(np.any(np.asarray(u) != 0))
 
 
-def compiled_runner(est, t, u, chunk: int, n_outputs: int):
+def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None):
     """``run_seeds_last`` of ``est`` compiled once for ``chunk`` seeds -> (run, seconds).
+
+    ``x0_hat`` (n,): the estimate's start, the same for every seed (default zero).
 
     ``run(y)`` takes up to ``chunk`` seeds, pads the batch with copies of its last seed (dropped
     again) and returns x_hat (S, N+1, n) as numpy.
@@ -75,7 +77,8 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int):
 
     t = jnp.asarray(t)
     u_arg = None if u is None else jnp.asarray(u)
-    fn = jax.jit(lambda yy, tt, uu: run_seeds_last(est, yy, tt, uu).x_hat)
+    x0 = None if x0_hat is None else np.asarray(x0_hat, dtype=float)
+    fn = jax.jit(lambda yy, tt, uu: run_seeds_last(est, yy, tt, uu, x0_hat=x0).x_hat)
     from jaxobs.parallel import seed_sharding
 
     sharding = seed_sharding(chunk)  # seeds split over local devices (None: one device)
@@ -103,7 +106,7 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int):
 # ------------------------------------------------------------------------------- built-ins
 
 
-def _ekf_config(scenario, study, u, solver: str | None, substeps: int):
+def _ekf_config(scenario, study, u, solver: str | None, substeps: int, P0=None):
     from jaxobs.estimators import ekf as E
 
     n, p = scenario.system.n_states, scenario.system.n_outputs
@@ -111,28 +114,29 @@ def _ekf_config(scenario, study, u, solver: str | None, substeps: int):
     if study is not None:  # the study file's filter statistics (paper convention)
         c = study.ekf
         return E.ekf_config(scenario.system, scenario.dt, c.process_variance * scenario.dt
-                            * np.eye(n), c.measurement_variance * np.eye(p), c.p0 * np.eye(n),
+                            * np.eye(n), c.measurement_variance * np.eye(p),
+                            c.p0 * np.eye(n) if P0 is None else P0,
                             solver=solver, substeps=substeps, use_input=_uses_input(u))
     Q, R = E.noise_statistics(scenario)
     if np.linalg.eigvalsh(R).min() <= 0:
         raise JaxobsError("the scenario's measurement noise covariance D Sigma D^T is singular "
                           "(one noise shared by all outputs): give the filter's R explicitly "
                           "(a study file's [ekf] table, or separate noise maps)")
-    return E.ekf_config(scenario.system, scenario.dt, Q, R, solver=solver, substeps=substeps,
-                        use_input=_uses_input(u))
+    return E.ekf_config(scenario.system, scenario.dt, Q, R, P0, solver=solver,
+                        substeps=substeps, use_input=_uses_input(u))
 
 
 def _ekf_prepare(form: str):
     def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                solver: str | None = None, substeps: int = 1, **unused):
+                solver: str | None = None, substeps: int = 1, x0_hat=None, P0=None, **unused):
         from jaxobs.estimators import ekf as E
 
         _no_options(unused, form)
-        cfg = _ekf_config(scenario, study, u, solver, substeps)
+        cfg = _ekf_config(scenario, study, u, solver, substeps, P0)
         build = E.ekf_seeds_last if form == "ekf" else E.ekf_cd_seeds_last
         est = build(scenario.system, cfg)
         run, comp = compiled_runner(est, t, u if cfg.use_input else None, chunk,
-                                    scenario.system.n_outputs)
+                                    scenario.system.n_outputs, x0_hat)
         extra = {"filter": {"form": "kalman-bucy" if form == "ekf" else "continuous-discrete",
                             "Q_intensity": cfg.Q.tolist(), "Q_per_step": (cfg.Q * cfg.dt).tolist(),
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist(),
@@ -179,7 +183,7 @@ def default_design(embedding=None, *, gain_bound: float = 100.0):
 
 def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
                   solver: str = "tsit5", substeps: int = 1, scheduling: str = "propagated",
-                  embedding=None, **unused):
+                  embedding=None, x0_hat=None, **unused):
     from jaxobs.estimators import nlpv as NL
 
     _no_options(unused, "nlpv")
@@ -191,7 +195,7 @@ def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUN
     use_input = _uses_input(u)
     est = NL.nlpv_observer_seeds_last(emb, design, cfg, use_input=use_input)
     run, comp = compiled_runner(est, t, u if use_input else None, chunk,
-                                scenario.system.n_outputs)
+                                scenario.system.n_outputs, x0_hat)
     extra = {"observer": {"solver": solver, "substeps": substeps, "scheduling": scheduling,
                           "injection": "backward Euler"},
              "design": {"method": design.method, "status": design.status,
@@ -361,12 +365,12 @@ def _filter_prepare(form: str):
     """UKF / iterated EKF entries: the EKF's noise statistics, their seeds-last layouts."""
 
     def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                iterations: int = 2, **unused):
+                iterations: int = 2, x0_hat=None, P0=None, **unused):
         from jaxobs.estimators import iekf as IE
         from jaxobs.estimators import ukf as UK
 
         _no_options(unused, form)
-        cfg = _ekf_config(scenario, study, u, None, 1)
+        cfg = _ekf_config(scenario, study, u, None, 1, P0)
         if form == "ukf":
             est = UK.ukf_seeds_last(scenario.system, cfg)
             settings = {"form": "ukf", **UK.UKFParams()._asdict()}
@@ -374,7 +378,7 @@ def _filter_prepare(form: str):
             est = IE.iekf_seeds_last(scenario.system, cfg, iterations)
             settings = {"form": "iekf", "iterations": iterations}
         run, comp = compiled_runner(est, t, u if cfg.use_input else None, chunk,
-                                    scenario.system.n_outputs)
+                                    scenario.system.n_outputs, x0_hat)
         extra = {"filter": {**settings, "Q_per_step": (cfg.Q * cfg.dt).tolist(),
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist()},
                  "compile_seconds": comp}
@@ -397,12 +401,16 @@ def mhe_config_for(study=None, *, mhe_dt: float = 0.05, horizon: int | None = No
 
 
 def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                 mhe_dt: float = 0.05, horizon: int | None = None, **options):
+                 mhe_dt: float = 0.05, horizon: int | None = None, x0_hat=None, P0=None,
+                 **options):
     from jaxobs.estimators.mhe import (
         convergence_statistics,
         mhe_sample_indices,
         run_mhe_batched,
     )
+
+    if P0 is not None:  # the full-information prior's weight is the inverse covariance
+        options["prior_weight"] = np.linalg.inv(np.asarray(P0, dtype=float))
 
     if study is not None and study.mhe.weighting == "noise-model":
         from jaxobs.estimators.mhe import noise_model_config
@@ -414,7 +422,8 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
     t_np = np.asarray(t)
     t_hat = t_np[mhe_sample_indices(t_np, config.mhe_dt)]
     u_arg = None if not _uses_input(u) else jnp.asarray(u)
-    run_jit = jax.jit(lambda yy: run_mhe_batched(config, scenario.system, yy, t_np, u_arg))
+    x0 = None if x0_hat is None else np.asarray(x0_hat, dtype=float)
+    run_jit = jax.jit(lambda yy: run_mhe_batched(config, scenario.system, yy, t_np, u_arg, x0))
     diags = []
     extra = {"mhe": {"mhe_dt": config.mhe_dt, "horizon": config.horizon,
                      "solver": config.solver, "max_iters": config.max_iters, "tol": config.tol,
