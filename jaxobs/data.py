@@ -90,7 +90,8 @@ def _read_npz(path: Path, what: str) -> Measurements:
         raise JaxobsError(f"{src}: not a readable .npz file ({exc})") from None
     for key in ("t", "y"):
         if key not in arrays:
-            raise JaxobsError(f"{src}: no array {key!r} (found: {', '.join(sorted(arrays)) or 'none'})")
+            found = ", ".join(sorted(arrays)) or "none"
+            raise JaxobsError(f"{src}: no array {key!r} (found: {found})")
     t, y, u = arrays["t"], arrays["y"], arrays.get("u")
     for key, a in (("t", t), ("y", y), ("u", u)):
         if a is not None and not np.issubdtype(a.dtype, np.number):

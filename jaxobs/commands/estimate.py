@@ -151,3 +151,23 @@ def run(args) -> int:
           f"{extra['estimator_seconds']:.2f} s -> {out}"
           + (f"; {bad} series diverged" if bad else ""))
     return 0
+
+
+def factory_scenario_from_args(args, *, noise_choices=("paper", "sde")):
+    """``jaxobs montecarlo --system``: the factory's system on --dt, --t-final with --noise and
+    --variance; x0 and input from a returned Scenario (zero otherwise)."""
+    from jaxobs._validation import check_choice, check_positive, steps_for
+    from jaxobs.systems.loading import load_factory, user_scenario
+
+    if args.estimator == "nlpv":
+        raise JaxobsError("--estimator: nlpv needs the two-link arm's NLPV embedding; it does "
+                          f"not run the --system {args.system!r}")
+    if args.noise_maps is not None:
+        raise JaxobsError("--noise-maps: applies to the arm; a --system keeps its own E and D")
+    if args.seeds < 1:
+        raise JaxobsError(f"--seeds: expected at least 1, got {args.seeds}")
+    check_choice("--noise", args.noise, noise_choices)
+    check_positive("--variance", args.variance)
+    steps_for(args.dt, args.t_final, dt_name="--dt", t_name="--t-final")
+    return user_scenario(load_factory(args.system), dt=args.dt, t_final=args.t_final,
+                         noise=args.noise, variance=args.variance)

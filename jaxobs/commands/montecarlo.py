@@ -24,6 +24,10 @@ def add_arguments(p):
                    help="the estimator to run")
     add_scenario_arguments(p, noise_choices=("paper", "sde"))
     p.set_defaults(seeds=1000, noise_maps=None)
+    p.add_argument("--system", default=None, metavar="MODULE:FACTORY",
+                   help="a user's system: a function returning a jaxobs ControlAffineSystem or "
+                        "Scenario (x0 and input from it, else 0); --dt, --t-final, --noise, "
+                        "--variance apply (default: the two-link arm)")
     p.add_argument("--design", default=None, metavar="FILE",
                    help="design JSON for nlpv (`jaxobs design --out`); default: Theorem 1 with "
                         "gains bounded by 100, computed on the fly")
@@ -64,9 +68,14 @@ def run(args) -> int:
     out = check_writable(args.out)
     if args.chunk < 1:
         raise JaxobsError(f"--chunk: expected at least 1, got {args.chunk}")
-    if args.noise_maps is None:
-        args.noise_maps = "shared" if args.estimator == "nlpv" else "separate"
-    scenario = scenario_from_args(args, noise_choices=("paper", "sde"))
+    if args.system is not None:
+        from jaxobs.commands.estimate import factory_scenario_from_args
+
+        scenario = factory_scenario_from_args(args, noise_choices=("paper", "sde"))
+    else:
+        if args.noise_maps is None:
+            args.noise_maps = "shared" if args.estimator == "nlpv" else "separate"
+        scenario = scenario_from_args(args, noise_choices=("paper", "sde"))
     interactive = sys.stdout.isatty()
     design, design_source = None, None
     if args.design is not None:

@@ -37,6 +37,19 @@ class ScenarioConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SystemConfig:
+    """The plant: "" for the paper's two-link arm, or ``factory = "MODULE:FACTORY"`` returning
+    a user's ``ControlAffineSystem`` or ``Scenario`` (``jaxobs.systems.loading``; [scenario]'s
+    keys still set the grid, x0, noise and variance, the system keeps its own E and D)."""
+
+    factory: str = ""
+
+
+#: what needs the arm's structure (its NLPV embedding, the design inputs): refused with a factory
+ARM_ONLY_ESTIMATORS = ("nlpv", "nlpv-shared")
+
+
+@dataclasses.dataclass(frozen=True)
 class SeedsConfig:
     """Seed counts: ``count`` for every estimator, ``mhe_fine`` for MHE at the finest MHE dt."""
 
@@ -98,6 +111,7 @@ class MHEConfig:
 class StudyConfig:
     """A whole study; ``estimators`` lists the Table 2 rows to run, in order."""
 
+    system: SystemConfig = dataclasses.field(default_factory=SystemConfig)
     scenario: ScenarioConfig = dataclasses.field(default_factory=ScenarioConfig)
     seeds: SeedsConfig = dataclasses.field(default_factory=SeedsConfig)
     bounds: BoundsConfig = dataclasses.field(default_factory=BoundsConfig)
@@ -251,6 +265,17 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
             )
     if cfg.seeds.single_run >= cfg.seeds.count or cfg.seeds.single_run < 0:
         raise JaxobsError(f"{src}: key 'seeds.single_run' expected a seed in 0..count-1")
+    if cfg.system.factory:  # a user's system: nothing that needs the arm's structure
+        arm_rows = [e for e in cfg.estimators if e in ARM_ONLY_ESTIMATORS]
+        if arm_rows:
+            raise JaxobsError(f"{src}: key 'estimators' has {arm_rows[0]!r}, which needs the "
+                              "two-link arm's NLPV embedding; with [system] factory list only "
+                              "ekf, ekf-cd, ukf, iekf, mhe")
+        for key, val in (("design.methods", cfg.design.methods),
+                         ("design.sweep", cfg.design.sweep)):
+            if val:
+                raise JaxobsError(f"{src}: key {key!r} designs observers for the two-link arm "
+                                  "only; with [system] factory set it to []")
 
 
 def quick(cfg: StudyConfig) -> StudyConfig:

@@ -118,8 +118,10 @@ def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
                     required=True)
     results["seeds"] = {"count": cfg.seeds.count, "values": list(range(cfg.seeds.count)),
                         "mhe_fine": cfg.seeds.mhe_fine, "single_run": cfg.seeds.single_run}
-    inputs = log.run("bounds", lambda: stages.design_inputs(cfg, truth), required=True)
-    results["bounds"] = {k: v for k, v in inputs.describe().items()}
+    arm = not cfg.system.factory  # bounds and designs exist for the arm only (validate_study)
+    inputs = (log.run("bounds", lambda: stages.design_inputs(cfg, truth), required=True)
+              if arm else None)
+    results["bounds"] = {k: v for k, v in inputs.describe().items()} if arm else {}
 
     designs: dict = {}
     table1: list[dict] = []
@@ -133,10 +135,13 @@ def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
         for v in variants:
             if not isinstance(v, Exception):
                 designs[(method, v.gain_bound)] = v
-    sweep = log.run("gain trade-off sweep", lambda: stages.tradeoff(cfg, inputs)) or []
+    sweep = []
+    if arm:
+        sweep = log.run("gain trade-off sweep", lambda: stages.tradeoff(cfg, inputs)) or []
     results["table1"] = table1
     results["tradeoff"] = sweep
-    write_text_atomic(out / "table1.md", stages.table1_text(table1, sweep, cfg.design.sigma))
+    if arm:
+        write_text_atomic(out / "table1.md", stages.table1_text(table1, sweep, cfg.design.sigma))
     for (method, k), d in designs.items():
         from jaxobs.design.io import save_design
 

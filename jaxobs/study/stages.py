@@ -19,10 +19,22 @@ from jaxobs.study.config import StudyConfig
 
 
 def scenario_for(cfg: StudyConfig):
-    """The study's ``Scenario`` (the arm, ``cfg.scenario``'s grid, noise and x0)."""
+    """The study's ``Scenario``: the arm (or ``cfg.system.factory``'s system) on
+    ``cfg.scenario``'s grid, noise and x0."""
     from jaxobs.simulate import paper_scenario
 
     sc = cfg.scenario
+    if cfg.system.factory:
+        from jaxobs.systems.loading import load_factory, user_scenario
+
+        what = "study: key 'system.factory'"
+        obj = load_factory(cfg.system.factory, what=what)
+        n = getattr(obj, "system", obj).n_states
+        if len(sc.x0) != n:
+            raise JaxobsError(f"study: key 'scenario.x0' has {len(sc.x0)} entries, the system "
+                              f"{cfg.system.factory!r} has {n} states")
+        return user_scenario(obj, dt=sc.dt, t_final=sc.t_final, x0=sc.x0, noise=sc.noise,
+                             variance=sc.variance, what=what)
     return paper_scenario(noise=sc.noise, dt=sc.dt, t_final=sc.t_final, x0=sc.x0,
                           noise_maps=sc.noise_maps, variance=sc.variance)
 
