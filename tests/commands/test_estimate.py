@@ -1,0 +1,86 @@
+"""`jaxobs estimate` on a CSV written for a user's own system module, and `montecarlo --system`."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from jaxobs.cli import main
+from jaxobs.data import read_measurements
+from jaxobs.simulate import simulate
+from jaxobs.study.montecarlo import run_estimator_on_truth
+from jaxobs.systems.loading import load_factory, user_scenario
+
+
+_RUN = {}
+
+
+@pytest.fixture
+def pendulum_csv(user_module, tmp_path):
+    """One noisy run of the user's pendulum, its clock starting at t = 2 s, as y.csv."""
+    if not _RUN:  # simulated once per session
+        truth = simulate(load_factory(f"{user_module}:scenario"), 1)
+        _RUN.update(t=2.0 + np.asarray(truth.t), y=np.asarray(truth.y)[0, :, 0])
+    rows = ["t,angle_meas"] + [f"{float(a)!r},{float(b)!r}"
+                               for a, b in zip(_RUN["t"], _RUN["y"], strict=True)]
+    (tmp_path / "y.csv").write_text("\n".join(rows) + "\n")
+    return user_module, tmp_path / "y.csv"
+
+
+def test_estimate_csv_equals_the_python_run(pendulum_csv, tmp_path):
+    module, data = pendulum_csv
+    rc = main(["estimate", "--system", f"{module}:scenario", "--data", str(data), "--estimator",
+               "ekf", "--x0-hat", "0.4,0", "--P0", "0.5,2", "--out", "x.csv"])
+    assert rc == 0
+    lines = (tmp_path / "x.csv").read_text().splitlines()
+    assert lines[0] == "t,angle,rate"
+    got = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
+    d = read_measurements(data)
+    scenario = user_scenario(load_factory(f"{module}:scenario"), dt=0.01, t_final=0.5)
+    _, x_hat, _ = run_estimator_on_truth("ekf", scenario, d.t - 2.0, d.y, x0_hat=[0.4, 0.0],
+                                         P0=np.diag([0.5, 2.0]))
+    np.testing.assert_allclose(got[:, 0], d.t, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got[:, 1:], x_hat[0], rtol=0, atol=1e-12)
+    assert np.abs(got[-1, 1:] - got[0, 1:]).max() > 0.1  # the filter did move
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda t: t.replace("2.04,", "2.045,", 1), "--data '.*': t is not uniform .*--estimator "
+                                                "ekf needs a uniform sample time"),
+    (lambda t: "\n".join(["t,a,b"] + [ln + ",0" for ln in t.splitlines()[1:]]),
+     "the system has 1 output\\(s\\), the file has 2"),
+])
+def test_estimate_refuses_bad_data(pendulum_csv, capsys, change, message):
+    module, data = pendulum_csv
+    data.write_text(change(data.read_text()))
+    rc = main(["estimate", "--system", f"{module}:system", "--data", str(data), "--estimator",
+               "ekf", "--out", "x.csv"])
+    assert rc == 2
+    assert re.search(message, capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--estimator", "nlpv"], "--estimator: nlpv needs the two-link arm's NLPV embedding"),
+    (["--estimator", "ekf", "--x0-hat", "1,2,3"], "--x0-hat: expected 2 finite number"),
+    (["--estimator", "ekf", "--P0", "1,-1"], "--P0: expected a positive definite matrix"),
+    (["--estimator", "ukf", "--solver", "tsit5"], "--solver: applies to nlpv and ekf-cd"),
+    (["--estimator", "ekf", "--system", "nope"], "--system: expected MODULE:FACTORY"),
+])
+def test_estimate_refuses_bad_flags(pendulum_csv, capsys, extra, message):
+    module, data = pendulum_csv
+    argv = ["estimate", "--system", f"{module}:system", "--data", str(data), "--out", "x.csv"]
+    assert main(argv + extra) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_montecarlo_runs_a_user_system(user_module, tmp_path):
+    argv = ["montecarlo", "--system", f"{user_module}:scenario", "--estimator", "ekf",
+            "--seeds", "3", "--dt", "0.01", "--t-final", "0.2", "--out", "mc.json"]
+    assert main(argv) == 0
+    got = json.loads((tmp_path / "mc.json").read_text())
+    assert got["state_names"] == ["angle", "rate"] and got["seeds"] == 3
+    assert got["dt"] == 0.01 and got["noise_maps"] == "separate" and got["diverged"] == 0
+    # the EKF tracks the measured angle (R = 0.1): a wrong system or grid would not
+    assert 0 < got["windows"]["0-0.2"]["median"][0] < 0.2
