@@ -1,0 +1,72 @@
+"""A study file with ``[system] factory``: a user's system through reproduce; arm-only keys
+refused."""
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxobs._validation import JaxobsError
+from jaxobs.study import stages
+from jaxobs.study.config import load_study
+from jaxobs.study.reproduce import reproduce
+
+STUDY = """
+estimators = {estimators}
+figures = false
+[system]
+factory = "{module}:system"
+[scenario]
+x0 = {x0}
+dt = 0.01
+t_final = 0.2
+windows = [[0.0, 0.2]]
+[seeds]
+count = 3
+mhe_fine = 2
+[design]
+methods = {methods}
+sweep = []
+[mhe]
+dts = [0.05]
+"""
+
+
+def study(tmp_path, module, estimators='["ekf"]', x0="[0.5, 0.0]", methods="[]"):
+    path = tmp_path / "user.toml"
+    path.write_text(STUDY.format(module=module, estimators=estimators, x0=x0, methods=methods))
+    return path
+
+
+def test_reproduce_runs_the_users_system(user_module, tmp_path):
+    cfg = load_study(study(tmp_path, user_module))
+    res = reproduce(cfg, tmp_path / "out", progress=lambda m: None)
+    assert not res["failed_stages"] and "bounds" not in res["stage_seconds"]
+    (row,) = res["table2"]
+    assert row["row"] == "ekf" and row["status"] == "ok" and row["steps"] == 20
+    saved = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert saved["config"]["system"]["factory"] == f"{user_module}:system"
+    assert not (tmp_path / "out" / "table1.md").exists()
+    # the truth is the pendulum from x0 = (0.5, 0): its angle error is small but not zero
+    assert 0 < np.median(row["per_seed"]["0-0.2"], axis=0)[0] < 0.2
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"estimators": '["ekf", "nlpv"]'}, "key 'estimators' has 'nlpv', which needs the two-link"),
+    ({"methods": '["nlpv"]'}, "key 'design.methods' designs observers for the two-link arm"),
+])
+def test_arm_only_keys_refused(user_module, tmp_path, kw, message):
+    with pytest.raises(JaxobsError, match=message):
+        load_study(study(tmp_path, user_module, **kw))
+
+
+def test_x0_must_match_the_users_system(user_module, tmp_path):
+    cfg = load_study(study(tmp_path, user_module, x0="[1.0, 1.0, 1.0]"))
+    with pytest.raises(JaxobsError, match="key 'scenario.x0' has 3 entries, the system .* 2 "
+                                          "states"):
+        stages.scenario_for(cfg)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(study(tmp_path, user_module).read_text().replace(
+        f"{user_module}:system", "no_such_module_xyz:f"))
+    with pytest.raises(JaxobsError, match="study: key 'system.factory': no module"):
+        stages.scenario_for(load_study(bad))
