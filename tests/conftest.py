@@ -2,7 +2,6 @@ import pytest
 
 import jaxobs  # noqa: F401  (float64 on)
 
-
 # A user's own system module, as `jaxobs estimate --system` / `[system] factory` import it.
 USER_PENDULUM = '''
 import jax.numpy as jnp
@@ -14,9 +13,13 @@ def drift(x):
     return jnp.array([x[1], -9.81 * jnp.sin(x[0]) - 0.2 * x[1]])
 
 
+def torque_map(x):
+    return jnp.array([[0.0], [1.0]])
+
+
 def system():
-    return ControlAffineSystem(drift, None, C=[[1.0, 0.0]], state_names=("angle", "rate"),
-                               name="pendulum")
+    return ControlAffineSystem(drift, torque_map, C=[[1.0, 0.0]], state_names=("angle", "rate"),
+                               input_names=("torque",), name="pendulum")
 
 
 def scenario():

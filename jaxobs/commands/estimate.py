@@ -130,6 +130,10 @@ def run(args) -> int:
         options["solver"] = args.solver
     if args.estimator == "mhe":
         options["mhe_dt"] = 0.05 if args.mhe_dt is None else args.mhe_dt
+        ratio = options["mhe_dt"] / dt
+        if not options["mhe_dt"] > 0 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            raise JaxobsError(f"--mhe-dt: expected a whole multiple of the data's sample time "
+                              f"{dt:g}, got {options['mhe_dt']:g}")
         if args.horizon is not None:
             options["horizon"] = args.horizon
     elif args.mhe_dt is not None or args.horizon is not None:

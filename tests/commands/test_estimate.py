@@ -12,34 +12,44 @@ from jaxobs.simulate import simulate
 from jaxobs.study.montecarlo import run_estimator_on_truth
 from jaxobs.systems.loading import load_factory, user_scenario
 
-
 _RUN = {}
+
+
+def write_csv(module, tmp_path, with_input=False):
+    """One noisy run of the user's pendulum, its clock starting at t = 2 s, as y.csv."""
+    if not _RUN:  # simulated once per session
+        truth = simulate(load_factory(f"{module}:scenario"), 1)
+        _RUN.update(t=2.0 + np.asarray(truth.t), y=np.asarray(truth.y)[0, :, 0])
+    rows = ["t,angle_meas"] + [f"{float(a)!r},{float(b)!r}"
+                               for a, b in zip(_RUN["t"], _RUN["y"], strict=True)]
+    if with_input:  # a torque column, named as the system names its input
+        rows = ["t,torque,angle_meas"] + [f"{a},{float(np.sin(10 * k))!r},{b}" for k, (a, b) in
+                                          enumerate(r.split(",") for r in rows[1:])]
+    (tmp_path / "y.csv").write_text("\n".join(rows) + "\n")
+    return module, tmp_path / "y.csv"
 
 
 @pytest.fixture
 def pendulum_csv(user_module, tmp_path):
-    """One noisy run of the user's pendulum, its clock starting at t = 2 s, as y.csv."""
-    if not _RUN:  # simulated once per session
-        truth = simulate(load_factory(f"{user_module}:scenario"), 1)
-        _RUN.update(t=2.0 + np.asarray(truth.t), y=np.asarray(truth.y)[0, :, 0])
-    rows = ["t,angle_meas"] + [f"{float(a)!r},{float(b)!r}"
-                               for a, b in zip(_RUN["t"], _RUN["y"], strict=True)]
-    (tmp_path / "y.csv").write_text("\n".join(rows) + "\n")
-    return user_module, tmp_path / "y.csv"
+    return write_csv(user_module, tmp_path)
 
 
-def test_estimate_csv_equals_the_python_run(pendulum_csv, tmp_path):
-    module, data = pendulum_csv
+def test_estimate_csv_equals_the_python_run(user_module, tmp_path):
+    module, data = write_csv(user_module, tmp_path, with_input=True)
     rc = main(["estimate", "--system", f"{module}:scenario", "--data", str(data), "--estimator",
                "ekf", "--x0-hat", "0.4,0", "--P0", "0.5,2", "--out", "x.csv"])
     assert rc == 0
     lines = (tmp_path / "x.csv").read_text().splitlines()
     assert lines[0] == "t,angle,rate"
     got = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
-    d = read_measurements(data)
     scenario = user_scenario(load_factory(f"{module}:scenario"), dt=0.01, t_final=0.5)
-    _, x_hat, _ = run_estimator_on_truth("ekf", scenario, d.t - 2.0, d.y, x0_hat=[0.4, 0.0],
-                                         P0=np.diag([0.5, 2.0]))
+    d = read_measurements(data, scenario.system)
+    assert d.input_names == ("torque",) and d.output_names == ("angle_meas",)
+    _, x_hat, _ = run_estimator_on_truth("ekf", scenario, d.t - 2.0, d.y, d.u,
+                                         x0_hat=[0.4, 0.0], P0=np.diag([0.5, 2.0]))
+    _, x_free, _ = run_estimator_on_truth("ekf", scenario, d.t - 2.0, d.y, x0_hat=[0.4, 0.0],
+                                          P0=np.diag([0.5, 2.0]))
+    assert np.abs(x_hat - x_free).max() > 1e-3  # the torque column was used
     np.testing.assert_allclose(got[:, 0], d.t, rtol=0, atol=1e-12)
     np.testing.assert_allclose(got[:, 1:], x_hat[0], rtol=0, atol=1e-12)
     assert np.abs(got[-1, 1:] - got[0, 1:]).max() > 0.1  # the filter did move
@@ -66,6 +76,9 @@ def test_estimate_refuses_bad_data(pendulum_csv, capsys, change, message):
     (["--estimator", "ekf", "--P0", "1,-1"], "--P0: expected a positive definite matrix"),
     (["--estimator", "ukf", "--solver", "tsit5"], "--solver: applies to nlpv and ekf-cd"),
     (["--estimator", "ekf", "--system", "nope"], "--system: expected MODULE:FACTORY"),
+    (["--estimator", "mhe", "--mhe-dt", "0.015"],
+     "--mhe-dt: expected a whole multiple of the data's sample time 0.01, got 0.015"),
+    (["--estimator", "ekf", "--out", "x.txt"], "--out: expected a .csv or .npz file"),
 ])
 def test_estimate_refuses_bad_flags(pendulum_csv, capsys, extra, message):
     module, data = pendulum_csv
