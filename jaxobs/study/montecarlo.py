@@ -7,8 +7,11 @@ Estimators are looked up in ``ESTIMATORS``, a registry of name -> ``EstimatorEnt
 ``prepare(scenario, t, u, *, design, study, chunk, **options)`` builds (and compiles) the
 estimator once and returns a ``Prepared``: ``run(y)`` maps measurements y (S, N+1, p) of at most
 ``chunk`` seeds to ``(t_hat (M,), x_hat (S, M, n))`` (the times it estimates at: the scenario
-grid, or a coarser one), and ``extra`` records its settings. ``register_estimator`` adds one
-(the lead adds "mhe", "ukf", "iekf" this way) without touching the rest of the study.
+grid, or a coarser one), and ``extra`` records its settings. Every built-in entry takes the
+options ``x0_hat`` (n,) (the start of every seed's estimate, default zero) and, except nlpv,
+``P0`` (n, n) (the initial covariance; MHE's prior weight is its inverse).
+``register_estimator`` adds one (the lead adds "mhe", "ukf", "iekf" this way) without touching
+the rest of the study.
 
 The built-in entries run the seeds-last fast path (``_batch_run.run_seeds_last``); every chunk is
 padded to the same size so one compilation serves all, and each seed's numbers do not depend on

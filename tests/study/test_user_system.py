@@ -70,3 +70,17 @@ def test_x0_must_match_the_users_system(user_module, tmp_path):
         f"{user_module}:system", "no_such_module_xyz:f"))
     with pytest.raises(JaxobsError, match="study: key 'system.factory': no module"):
         stages.scenario_for(load_study(bad))
+
+
+@pytest.mark.parametrize("name", ["ekf"])
+def test_initial_estimate_options(user_module, name):
+    """x0_hat and P0 reach the filter: with P0 ~ 0 the first estimate stays at x0_hat."""
+    from jaxobs.study.montecarlo import run_estimator_on_truth
+    from jaxobs.systems.loading import load_factory, user_scenario
+
+    sc = user_scenario(load_factory(f"{user_module}:system"), dt=0.01, t_final=0.05)
+    y = np.ones((1, 6, 1))
+    _, x_hat, extra = run_estimator_on_truth(name, sc, np.asarray(sc.times), y,
+                                             x0_hat=[0.3, -0.2], P0=1e-12 * np.eye(2))
+    np.testing.assert_allclose(x_hat[0, 0], [0.3, -0.2], atol=1e-9)
+    assert extra["filter"]["P0"] == (1e-12 * np.eye(2)).tolist()
