@@ -117,6 +117,9 @@ def run(args) -> int:
     scenario = estimate_scenario(args.system, dt, n_steps * dt, args.variance)
     system = scenario.system
     data = read_measurements(args.data, system)
+    if out.suffix.lower() == ".csv" and data.y.shape[0] > 1:
+        raise JaxobsError(f"--out: a CSV holds one series, --data has {data.y.shape[0]} "
+                          "(write .npz)")
     options = {}
     if args.x0_hat is not None:
         options["x0_hat"] = parse_numbers("--x0-hat", args.x0_hat, (system.n_states,))

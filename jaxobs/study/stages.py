@@ -236,6 +236,7 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
     s0 = cfg.seeds.single_run
     out = {
         "row": row.key, "label": row.label, "status": "ok", "seeds": row.seeds,
+        "system": scenario.system.name, "state_names": list(scenario.system.state_names),
         "steps": steps, "diverged": summary["diverged"],
         "diverged_seeds": summary["diverged_seeds"], "windows": summary["windows"],
         "single_run": {w: np.asarray(v)[s0].tolist() for w, v in summary["per_seed"].items()},

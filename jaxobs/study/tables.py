@@ -27,6 +27,8 @@ def _fmt(v: float) -> str:
 def paper_row_key(row: dict) -> str | None:
     """Which of the paper's rows a study row corresponds to (None if the paper has none)."""
     key = row["row"]
+    if row.get("system", "two_link_arm") != "two_link_arm":  # a user's system ([system] factory)
+        return None
     if key == "nlpv-shared":  # the paper's NLPV row was run on its NLPV-section noise
         return "nlpv"
     if key in PAPER_TABLE2 and key != "nlpv":

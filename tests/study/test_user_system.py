@@ -19,8 +19,8 @@ factory = "{module}:system"
 [scenario]
 x0 = {x0}
 dt = 0.01
-t_final = 0.2
-windows = [[0.0, 0.2]]
+t_final = 15.0
+windows = [[0.0, 15.0]]  # the paper's window: its (arm's) values must not show for the pendulum
 [seeds]
 count = 3
 mhe_fine = 2
@@ -43,12 +43,15 @@ def test_reproduce_runs_the_users_system(user_module, tmp_path):
     res = reproduce(cfg, tmp_path / "out", progress=lambda m: None)
     assert not res["failed_stages"] and "bounds" not in res["stage_seconds"]
     (row,) = res["table2"]
-    assert row["row"] == "ekf" and row["status"] == "ok" and row["steps"] == 20
+    assert row["row"] == "ekf" and row["status"] == "ok" and row["steps"] == 1500
     saved = json.loads((tmp_path / "out" / "results.json").read_text())
     assert saved["config"]["system"]["factory"] == f"{user_module}:system"
     assert not (tmp_path / "out" / "table1.md").exists()
+    assert row["system"] == "pendulum" and row["state_names"] == ["angle", "rate"]
+    table = (tmp_path / "out" / "table2.md").read_text()
+    assert "[0-15 s]" in table and "(paper" not in table
     # the truth is the pendulum from x0 = (0.5, 0): its angle error is small but not zero
-    assert 0 < np.median(row["per_seed"]["0-0.2"], axis=0)[0] < 0.2
+    assert 0 < np.median(row["per_seed"]["0-15"], axis=0)[0] < 0.2
 
 
 @pytest.mark.parametrize("kw, message", [
