@@ -47,7 +47,11 @@ def _input_columns(header: list[str], input_names) -> list[str]:
 
 def _read_csv(path: Path, what: str, input_names) -> Measurements:
     src = f"{what} {str(path)!r}"
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's byte-order mark is dropped
+    except UnicodeDecodeError as exc:
+        raise JaxobsError(f"{src}: not a UTF-8 text file ({exc.reason} at byte {exc.start})"
+                          ) from None
     lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines())
              if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:

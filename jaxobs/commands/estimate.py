@@ -92,6 +92,34 @@ def estimate_scenario(spec: str | None, dt: float, t_final: float, variance: flo
     return user_scenario(load_factory(spec), dt=dt, t_final=t_final, variance=variance)
 
 
+def estimator_options(args, n: int, dt: float) -> dict:
+    """The estimator's options from --x0-hat, --P0, --solver, --mhe-dt, --horizon (n states,
+    the data's sample time dt), each checked against the estimator it applies to."""
+    options = {}
+    if args.x0_hat is not None:
+        options["x0_hat"] = parse_numbers("--x0-hat", args.x0_hat, (n,))
+    if args.P0 is not None:
+        if args.estimator == "nlpv":
+            raise JaxobsError("--P0: the nlpv observer has no covariance")
+        options["P0"] = covariance_from_flag("--P0", args.P0, n)
+    if args.solver is not None:
+        if args.estimator not in ("nlpv", "ekf-cd"):
+            raise JaxobsError(f"--solver: applies to nlpv and ekf-cd, not {args.estimator}")
+        options["solver"] = args.solver
+    if args.estimator == "mhe":
+        options["mhe_dt"] = 0.05 if args.mhe_dt is None else args.mhe_dt
+        ratio = options["mhe_dt"] / dt
+        if not options["mhe_dt"] > 0 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            raise JaxobsError(f"--mhe-dt: expected a whole multiple of the data's sample time "
+                              f"{dt:g}, got {options['mhe_dt']:g}")
+        if args.horizon is not None:
+            options["horizon"] = args.horizon
+    elif args.mhe_dt is not None or args.horizon is not None:
+        raise JaxobsError(f"--mhe-dt, --horizon: apply to the mhe estimator, not "
+                          f"{args.estimator}")
+    return options
+
+
 def run(args) -> int:
     from jaxobs.commands._common import check_writable
     from jaxobs.data import read_measurements, uniform_step, write_estimates
@@ -120,28 +148,7 @@ def run(args) -> int:
     if out.suffix.lower() == ".csv" and data.y.shape[0] > 1:
         raise JaxobsError(f"--out: a CSV holds one series, --data has {data.y.shape[0]} "
                           "(write .npz)")
-    options = {}
-    if args.x0_hat is not None:
-        options["x0_hat"] = parse_numbers("--x0-hat", args.x0_hat, (system.n_states,))
-    if args.P0 is not None:
-        if args.estimator == "nlpv":
-            raise JaxobsError("--P0: the nlpv observer has no covariance")
-        options["P0"] = covariance_from_flag("--P0", args.P0, system.n_states)
-    if args.solver is not None:
-        if args.estimator not in ("nlpv", "ekf-cd"):
-            raise JaxobsError(f"--solver: applies to nlpv and ekf-cd, not {args.estimator}")
-        options["solver"] = args.solver
-    if args.estimator == "mhe":
-        options["mhe_dt"] = 0.05 if args.mhe_dt is None else args.mhe_dt
-        ratio = options["mhe_dt"] / dt
-        if not options["mhe_dt"] > 0 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
-            raise JaxobsError(f"--mhe-dt: expected a whole multiple of the data's sample time "
-                              f"{dt:g}, got {options['mhe_dt']:g}")
-        if args.horizon is not None:
-            options["horizon"] = args.horizon
-    elif args.mhe_dt is not None or args.horizon is not None:
-        raise JaxobsError(f"--mhe-dt, --horizon: apply to the mhe estimator, not "
-                          f"{args.estimator}")
+    options = estimator_options(args, system.n_states, dt)
     design = None
     if args.estimator == "nlpv":
         design = (load_design(args.design) if args.design is not None
