@@ -263,9 +263,11 @@ def figures(cfg: StudyConfig, out: Path, truth, single: dict, rows: list[dict],
     files = []
     s0 = cfg.seeds.single_run
     labels = {r["row"]: r["label"] for r in rows}
-    for key, d in single.items():
+    names = {r["row"]: r.get("state_names") for r in rows} if cfg.system.factory else {}
+    for key, d in single.items():  # a user's system: its own state names on the panels
         fig = F.states_figure(d["t_truth"], d["x_truth"], d["t"], d["x_hat"],
-                              f"{labels[key]}: true and estimated states (seed {s0})")
+                              f"{labels[key]}: true and estimated states (seed {s0})",
+                              state_labels=names.get(key))
         files += F.save(fig, out, f"states_{key}")
     for key in ("nlpv", "nlpv-shared"):
         if key in single:
