@@ -27,7 +27,11 @@ def add_arguments(p):
     p.add_argument("--estimator", required=True, choices=sorted(ESTIMATORS),
                    help="the estimator to run")
     add_scenario_arguments(p, noise_choices=("paper", "sde"))
-    p.set_defaults(seeds=1000)
+    p.set_defaults(seeds=1000, noise_maps=None)  # separate, unless --system (below)
+    p.add_argument("--system", default=None, metavar="MODULE:FACTORY",
+                   help="a user's system: a function returning a jaxobs ControlAffineSystem or "
+                        "Scenario (x0 and input from it, else 0); --dt, --t-final, --noise, "
+                        "--variance apply (default: the two-link arm)")
     p.add_argument("--design", default=None, metavar="FILE",
                    help="design JSON for nlpv (`jaxobs design --out`); default: the default "
                         "design for the run's noise maps, computed on the fly")
@@ -76,7 +80,14 @@ def run(args) -> int:
     out = check_writable(args.out)
     if args.chunk < 1:
         raise JaxobsError(f"--chunk: expected at least 1, got {args.chunk}")
-    scenario = scenario_from_args(args, noise_choices=("paper", "sde"))
+    if args.system is not None:
+        from jaxobs.commands.estimate import factory_scenario_from_args
+
+        scenario = factory_scenario_from_args(args, noise_choices=("paper", "sde"))
+    else:
+        if args.noise_maps is None:  # the same noise model for every estimator (issue 15)
+            args.noise_maps = "separate"
+        scenario = scenario_from_args(args, noise_choices=("paper", "sde"))
     interactive = sys.stdout.isatty()
     if args.estimator != "nlpv" and (args.design is not None or args.allow_unverified_design):
         raise JaxobsError(f"--design, --allow-unverified-design: only the nlpv estimator uses a "

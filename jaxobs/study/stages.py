@@ -19,10 +19,22 @@ from jaxobs.study.config import StudyConfig
 
 
 def scenario_for(cfg: StudyConfig):
-    """The study's ``Scenario`` (the arm, ``cfg.scenario``'s grid, noise and x0)."""
+    """The study's ``Scenario``: the arm (or ``cfg.system.factory``'s system) on
+    ``cfg.scenario``'s grid, noise and x0."""
     from jaxobs.simulate import paper_scenario
 
     sc = cfg.scenario
+    if cfg.system.factory:
+        from jaxobs.systems.loading import load_factory, user_scenario
+
+        what = "study: key 'system.factory'"
+        obj = load_factory(cfg.system.factory, what=what)
+        n = getattr(obj, "system", obj).n_states
+        if len(sc.x0) != n:
+            raise JaxobsError(f"study: key 'scenario.x0' has {len(sc.x0)} entries, the system "
+                              f"{cfg.system.factory!r} has {n} states")
+        return user_scenario(obj, dt=sc.dt, t_final=sc.t_final, x0=sc.x0, noise=sc.noise,
+                             variance=sc.variance, what=what)
     return paper_scenario(noise=sc.noise, dt=sc.dt, t_final=sc.t_final, x0=sc.x0,
                           noise_maps=sc.noise_maps, variance=sc.variance)
 
@@ -312,6 +324,7 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
     s0 = cfg.seeds.single_run
     out = {
         "row": row.key, "label": row.label, "status": "ok", "seeds": row.seeds,
+        "system": scenario.system.name, "state_names": list(scenario.system.state_names),
         "steps": steps, "diverged": summary["diverged"],
         "diverged_seeds": summary["diverged_seeds"], "windows": summary["windows"],
         "single_run": {w: np.asarray(v)[s0].tolist() for w, v in summary["per_seed"].items()},
@@ -339,9 +352,11 @@ def figures(cfg: StudyConfig, out: Path, truth, single: dict, rows: list[dict],
     files = []
     s0 = cfg.seeds.single_run
     labels = {r["row"]: r["label"] for r in rows}
-    for key, d in single.items():
+    names = {r["row"]: r.get("state_names") for r in rows} if cfg.system.factory else {}
+    for key, d in single.items():  # a user's system: its own state names on the panels
         fig = F.states_figure(d["t_truth"], d["x_truth"], d["t"], d["x_hat"],
-                              f"{labels[key]}: true and estimated states (seed {s0})")
+                              f"{labels[key]}: true and estimated states (seed {s0})",
+                              state_labels=names.get(key))
         files += F.save(fig, out, f"states_{key}")
     for key in ("nlpv", "nlpv-shared"):
         if key in single:
