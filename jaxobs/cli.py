@@ -1,7 +1,8 @@
 """The ``jaxobs`` command: argument parsing and one-line errors only; the work lives in the package.
 
 Each subcommand is a module ``jaxobs.commands.<name>`` with ``add_arguments(parser)`` and
-``run(args) -> int``; its docstring's first line is the help text.
+``run(args) -> int``; its docstring's first line is the help text in the command list, the whole
+docstring the description of ``jaxobs <name> --help``.
 """
 
 from __future__ import annotations
@@ -20,6 +21,32 @@ COMMANDS = (
     ("tune-mhe", "tune_mhe"),
 )
 
+EXIT_CODES = """exit codes:
+  0    success
+  1    an unexpected error (a bug: please report the traceback); design --require-verified:
+       the design is not verified
+  2    bad input or an unusable result (a one-line message naming the flag, key or file)
+  3    reproduce: the study finished but a stage failed (recorded in its tables)
+  130  interrupted (Ctrl-C); files already in place are left as they were"""
+
+
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line (exit 2), as every other error."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the docstrings' layout; appends "(default: X)" where the help does not say it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("default" in text or not action.option_strings
+                or action.default in (None, False, argparse.SUPPRESS)):
+            return text
+        return text + " (default: %(default)s)"
+
 
 def _load_commands():
     loaded = []
@@ -34,19 +61,39 @@ def _load_commands():
     return loaded
 
 
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("jaxobs")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="jaxobs",
         description="JAX-accelerated nonlinear state estimation: NLPV observers, EKF, MHE.",
+        epilog=EXIT_CODES + "\n\n`jaxobs COMMAND --help` describes a command and its outputs.",
+        formatter_class=HelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"jaxobs {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, mod in _load_commands():
-        doc = (mod.__doc__ or name).strip().splitlines()[0]
-        p = sub.add_parser(name, help=doc, description=doc)
+        doc = (mod.__doc__ or name).strip()
+        p = sub.add_parser(name, help=doc.splitlines()[0], description=doc,
+                           epilog=EXIT_CODES, formatter_class=HelpFormatter)
         mod.add_arguments(p)
+        p.add_argument("--quiet", action="store_true",
+                       help="no progress messages (results and errors still print)")
         p.set_defaults(_run=mod.run)
     return parser
+
+
+def one_line(text: str) -> str:
+    """A message as one line (newlines folded)."""
+    return "; ".join(part.strip() for part in str(text).splitlines() if part.strip())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,10 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except JaxobsError as exc:
-        print(f"jaxobs {args.command}: error: {exc}", file=sys.stderr)
+        print(f"jaxobs {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except (OSError, ValueError) as exc:
-        print(f"jaxobs {args.command}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"jaxobs {args.command}: error: {type(exc).__name__}: {one_line(exc)}",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"jaxobs {args.command}: interrupted", file=sys.stderr)

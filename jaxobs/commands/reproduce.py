@@ -1,4 +1,15 @@
-"""Run the paper's study end to end: Table 1 designs, Table 2 over seeds, figures."""
+"""Run the paper's study end to end: Table 1 designs, Table 2 over seeds, figures.
+
+    jaxobs reproduce [--config my.toml] [--seeds N] [--quick] [--no-figures] [--out results]
+
+Writes to --out: table1.md (the designs), table2.md and table2.csv (errors over seeds),
+results.json (every number, the configuration, versions, seeds, stage timings), design_*.json,
+the figures (states_<row>, nlpv_error, nlpv_shared_error, error_distribution, tradeoff; PNG and
+PDF) and manifest.json, written last (each file's size and SHA-256). The files appear only when
+the run is complete; files of an earlier study run in --out that this run does not write are
+removed (listed in the manifest). Ctrl-C stops at the next stage or chunk of seeds (exit 130)
+and leaves --out as it was. Exit 3 when a stage failed (recorded in the tables).
+"""
 
 from __future__ import annotations
 
@@ -10,20 +21,26 @@ def add_arguments(p):
                    help="study file (TOML) on top of the paper's (jaxobs/study/paper.toml)")
     p.add_argument("--seeds", type=int, default=None,
                    help="seeds for every row (overrides seeds.count; MHE at its finest dt "
-                        "keeps seeds.mhe_fine)")
-    p.add_argument("--out", default="results", help="output directory (default results/)")
+                        "keeps seeds.mhe_fine); default: seeds.count of the study (1000)")
+    p.add_argument("--out", default="results", help="output directory")
     p.add_argument("--quick", action="store_true",
-                   help="a small version (8 seeds, 2 for fine MHE, a short sweep): under a minute")
+                   help="a small version: at most 8 seeds (2 for MHE at its finest dt), 4 for "
+                        "the bounds, the first 3 gain bounds of the sweep; prints what it "
+                        "changed; about a minute")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
 
 
 def run(args) -> int:
+    from pathlib import Path
+
+    from jaxobs._signals import deferred_sigint
     from jaxobs._validation import JaxobsError
-    from jaxobs.study.config import load_study, quick, validate_study
+    from jaxobs.study.config import config_changes, load_study, quick, validate_study
     from jaxobs.study.reproduce import check_output_dir, reproduce
 
-    out = check_output_dir(args.out)  # before any work
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     cfg = load_study(args.config)
+    study = cfg
     if args.quick:
         cfg = quick(cfg)
     if args.seeds is not None:
@@ -34,5 +51,18 @@ def run(args) -> int:
     if args.no_figures:
         cfg = dataclasses.replace(cfg, figures=False)
     validate_study(cfg, "--seeds/--quick")
-    results = reproduce(cfg, out, progress=lambda m: print(m, flush=True))
+    changes = config_changes(study, cfg)
+    if changes:
+        flags = "/".join(f for f, on in (("--quick", args.quick), ("--seeds", args.seeds),
+                                         ("--no-figures", args.no_figures)) if on)
+        say(f"{flags} changed: " + "; ".join(changes))
+    created = not Path(args.out).exists()
+    out = check_output_dir(args.out)  # after the config's checks, before any work
+    try:
+        with deferred_sigint():
+            results = reproduce(cfg, out, progress=say)
+    except BaseException:
+        if created and not any(out.iterdir()):
+            out.rmdir()  # leave no empty directory behind
+        raise
     return 0 if not results["failed_stages"] else 3

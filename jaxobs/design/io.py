@@ -137,7 +137,9 @@ def write_json_atomic(path: str | os.PathLike, data: Any) -> None:
         with os.fdopen(fd, "w") as fh:
             json.dump(_plain(data), fh, indent=1)
             fh.write("\n")
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a results file is meant to be shared
+        from jaxobs._files import umask_mode
+
+        os.chmod(tmp, umask_mode())  # mkstemp makes 0600; the user's umask decides
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -197,6 +197,12 @@ def _read_toml(path: Path) -> dict:
         raise JaxobsError(f"study file {str(path)!r} does not exist") from None
     except tomllib.TOMLDecodeError as exc:
         raise JaxobsError(f"study file {str(path)!r} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise JaxobsError(f"study file {str(path)!r} is not UTF-8 text (byte {exc.start}: "
+                          f"{exc.reason})") from None
+    except OSError as exc:
+        raise JaxobsError(f"study file {str(path)!r} cannot be read: {exc.strerror or exc}") \
+            from None
 
 
 def load_study(path: str | Path | None = None) -> StudyConfig:
@@ -223,8 +229,6 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
         steps_for(sc.dt, sc.t_final, dt_name="scenario.dt", t_name="scenario.t_final")
     except JaxobsError as exc:
         raise JaxobsError(f"{src}: {exc}") from None
-    if len(sc.x0) < 1:
-        raise JaxobsError(f"{src}: key 'scenario.x0' expected a non-empty list")
     for i, w in enumerate(sc.windows):
         if len(w) != 2 or not 0.0 <= w[0] < w[1] <= sc.t_final + 1e-12:
             raise JaxobsError(
@@ -242,6 +246,29 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
                      ("ekf.p0", cfg.ekf.p0)):
         if not val > 0:
             raise JaxobsError(f"{src}: key {key!r} expected a positive number, got {val}")
+    if not cfg.estimators:
+        raise JaxobsError(f"{src}: key 'estimators' expected at least one of {ESTIMATOR_ROWS}, "
+                          "got []")
+    if len(sc.x0) != 4:
+        raise JaxobsError(f"{src}: key 'scenario.x0' expected 4 numbers (the arm's q1, q2, "
+                          f"q1-dot, q2-dot), got {len(sc.x0)}")
+    m = cfg.mhe
+    for key, val in (("mhe.arrival_weight", m.arrival_weight),
+                     ("mhe.process_weight", m.process_weight),
+                     ("mhe.measurement_weight", m.measurement_weight),
+                     ("mhe.prior_weight", m.prior_weight)):
+        if not 0 < val < float("inf"):  # checked under any weighting, before any work
+            raise JaxobsError(f"{src}: key {key!r} expected a positive number, got {val}")
+    if m.max_iters < 0:
+        raise JaxobsError(f"{src}: key 'mhe.max_iters' expected 0 (the solver's default) or "
+                          f"more, got {m.max_iters}")
+    if not 0 <= cfg.bounds.margin < float("inf"):
+        raise JaxobsError(f"{src}: key 'bounds.margin' expected a non-negative number, got "
+                          f"{cfg.bounds.margin}")
+    for i, k in enumerate(cfg.design.sweep):
+        if not k > 0:
+            raise JaxobsError(f"{src}: key 'design.sweep[{i}]' expected a positive gain bound, "
+                              f"got {k}")
     for i, mdt in enumerate(cfg.mhe.dts):
         ratio = mdt / sc.dt
         if mdt <= 0 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
@@ -250,15 +277,35 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
                 f"{sc.dt}"
             )
     if cfg.seeds.single_run >= cfg.seeds.count or cfg.seeds.single_run < 0:
-        raise JaxobsError(f"{src}: key 'seeds.single_run' expected a seed in 0..count-1")
+        raise JaxobsError(f"{src}: key 'seeds.single_run' expected a seed in "
+                          f"0..{cfg.seeds.count - 1} (seeds.count - 1), got {cfg.seeds.single_run}")
 
 
 def quick(cfg: StudyConfig) -> StudyConfig:
-    """A small version of a study for smoke runs and tests (few seeds, coarse MHE only)."""
+    """A small version of a study for smoke runs and tests (few seeds, a short sweep); see
+    ``config_changes`` for what it changed."""
+    count = min(cfg.seeds.count, 8)
     return dataclasses.replace(
         cfg,
-        seeds=dataclasses.replace(cfg.seeds, count=min(cfg.seeds.count, 8),
-                                  mhe_fine=min(cfg.seeds.mhe_fine, 2), single_run=0),
+        seeds=dataclasses.replace(cfg.seeds, count=count,
+                                  mhe_fine=min(cfg.seeds.mhe_fine, 2),
+                                  single_run=cfg.seeds.single_run if cfg.seeds.single_run < count
+                                  else 0),
         bounds=dataclasses.replace(cfg.bounds, seeds=min(cfg.bounds.seeds, 4)),
         design=dataclasses.replace(cfg.design, sweep=cfg.design.sweep[:3]),
     )
+
+
+def config_changes(before: StudyConfig, after: StudyConfig) -> list[str]:
+    """The keys ``after`` changes, as "key old -> new" (lists of more than 4 items by length)."""
+    def show(v):
+        return f"{len(v)} items" if isinstance(v, list) and len(v) > 4 else repr(v)
+
+    def walk(a: dict, b: dict, prefix: str):
+        for k in a:
+            if isinstance(a[k], dict):
+                yield from walk(a[k], b[k], f"{prefix}{k}.")
+            elif a[k] != b[k]:
+                yield f"{prefix}{k} {show(a[k])} -> {show(b[k])}"
+
+    return list(walk(before.to_json(), after.to_json(), ""))

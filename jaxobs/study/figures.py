@@ -33,8 +33,15 @@ STYLE = {
     "axes.spines.top": False,
     "axes.spines.right": False,
 }
-STATE_LABELS = (r"$q_1$ [rad]", r"$q_2$ [rad]", r"$\dot q_1$ [rad/s]", r"$\dot q_2$ [rad/s]")
-ERROR_LABELS = (r"$e_1$ [rad]", r"$e_2$ [rad]", r"$e_3$ [rad/s]", r"$e_4$ [rad/s]")
+STATE_SYMBOLS = (r"$q_1$", r"$q_2$", r"$\dot q_1$", r"$\dot q_2$")
+STATE_UNITS = ("rad", "rad", "rad/s", "rad/s")
+STATE_LABELS = tuple(f"{s} [{u}]" for s, u in zip(STATE_SYMBOLS, STATE_UNITS, strict=True))
+#: error panels name the state they are the error of: "error of q1 [rad]"
+ERROR_LABELS = tuple(f"error of {s} [{u}]" for s, u in zip(STATE_SYMBOLS, STATE_UNITS,
+                                                             strict=True))
+#: the L2-in-time error sqrt(int e^2 dt) of a state in [u] is in [u s^1/2]
+L2_LABELS = tuple(f"{s} [{u}" + r"$\cdot$s$^{1/2}$]" for s, u in zip(STATE_SYMBOLS, STATE_UNITS,
+                                                                      strict=True))
 
 
 def _labels(n: int, base: Sequence[str], prefix: str) -> list[str]:
@@ -42,82 +49,112 @@ def _labels(n: int, base: Sequence[str], prefix: str) -> list[str]:
 
 
 def save(fig, out_dir: Path, name: str) -> list[str]:
-    """Write ``name``.png and ``name``.pdf; returns the file names."""
+    """Write ``name``.png and ``name``.pdf, each by rename (never half-written); returns the
+    file names."""
+    from jaxobs._files import atomic_path
+    from jaxobs._signals import signal_hook
+
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
-    for ext in ("png", "pdf"):
-        path = out_dir / f"{name}.{ext}"
-        fig.savefig(path, bbox_inches="tight")
-        files.append(path.name)
-    plt.close(fig)
+    try:
+        for ext in ("png", "pdf"):
+            path = out_dir / f"{name}.{ext}"
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp, format=ext, bbox_inches="tight")
+            files.append(path.name)
+            signal_hook("figure file")
+    finally:
+        plt.close(fig)
     return files
 
 
 def states_figure(t, x, t_hat, x_hat, title: str, state_labels=None):
-    """True (t (N+1,), x (N+1, n)) against estimated (t_hat, x_hat) states, one panel a state."""
+    """True (t (N+1,), x (N+1, n)) against estimated (t_hat, x_hat) states, one panel a state;
+    the legend sits above the panels, clear of the curves."""
     n = x.shape[1]
     labels = state_labels or _labels(n, STATE_LABELS, "x")
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(n, 1, figsize=(6.4, 1.5 * n + 0.6), sharex=True)
-        for i, ax in enumerate(np.atleast_1d(axes)):
+        fig, axes = plt.subplots(n, 1, figsize=(6.4, 1.5 * n + 0.9), sharex=True,
+                                 layout="constrained")
+        axes = np.atleast_1d(axes)
+        for i, ax in enumerate(axes):
             ax.plot(t, x[:, i], color="black", label="true")
             ax.plot(t_hat, x_hat[:, i], color="tab:red", linestyle="--", label="estimate")
             ax.set_ylabel(labels[i])
-        axes[0].set_title(title)
-        axes[0].legend(loc="upper right", ncols=2)
+        fig.suptitle(title)
+        fig.legend(*axes[0].get_legend_handles_labels(), loc="outside upper right", ncols=2)
         axes[-1].set_xlabel("time [s]")
-        fig.align_ylabels()
     return fig
 
 
 def error_figure(t, x, x_hat, title: str, error_labels=None):
     """Estimation error x - x_hat over time, one panel a state."""
     n = x.shape[1]
-    labels = error_labels or _labels(n, ERROR_LABELS, "e")
+    labels = error_labels or _labels(n, ERROR_LABELS, "error of x")
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(n, 1, figsize=(6.4, 1.4 * n + 0.6), sharex=True)
+        fig, axes = plt.subplots(n, 1, figsize=(6.4, 1.4 * n + 0.6), sharex=True,
+                                 layout="constrained")
         for i, ax in enumerate(np.atleast_1d(axes)):
             ax.plot(t, x[:, i] - x_hat[:, i], color="tab:blue")
             ax.set_ylabel(labels[i])
             ax.axhline(0.0, color="black", linewidth=0.6)
-        axes[0].set_title(title)
-        axes[-1].set_xlabel("time [s]")
-        fig.align_ylabels()
+        fig.suptitle(title)
+        np.atleast_1d(axes)[-1].set_xlabel("time [s]")
     return fig
 
 
 def distribution_figure(per_seed: dict[str, np.ndarray], window: str, error_labels=None):
-    """Box plots of per-seed L2 errors (S, n) per method, one panel a state (log scale)."""
+    """Box plots of per-seed L2 errors (S, n) per method, one panel a state (log scale);
+    ``error_labels``: the panel titles, each with its unit."""
     names = list(per_seed)
     n = next(iter(per_seed.values())).shape[1]
-    labels = error_labels or _labels(n, ERROR_LABELS, "e")
+    labels = error_labels or _labels(n, L2_LABELS, "x")
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(1, n, figsize=(1.9 * n + 1.0, 3.0), sharey=True)
+        fig, axes = plt.subplots(1, n, figsize=(max(1.9, 0.45 * len(names) + 0.6) * n + 1.0,
+                                                3.4), sharey=True, layout="constrained")
         for i, ax in enumerate(np.atleast_1d(axes)):
             data = [np.asarray(per_seed[k])[:, i] for k in names]
             data = [d[np.isfinite(d)] for d in data]
             ax.boxplot(data, tick_labels=names, showfliers=True, flierprops={"markersize": 2})
             ax.set_yscale("log")
-            ax.set_title(f"L2 error of {labels[i].split(' ')[0]}")
+            ax.set_title(labels[i])
             ax.tick_params(axis="x", rotation=60)
-        np.atleast_1d(axes)[0].set_ylabel(f"L2 error on {window} s")
+            for tick in ax.get_xticklabels():
+                tick.set_horizontalalignment("right")
+                tick.set_rotation_mode("anchor")
+        np.atleast_1d(axes)[0].set_ylabel(f"L2 error on {window} s (unit in panel title)")
         fig.suptitle(f"Distribution over seeds ({window} s)", fontsize=9)
-        fig.tight_layout()
     return fig
 
 
 def tradeoff_figure(points: list[dict]):
-    """mu against the largest gain entry; points: dicts with gain_bound, mu, max_gain."""
+    """mu against the largest gain entry; points: dicts with gain_bound, mu, max_gain, feasible.
+
+    An infeasible (or unsolved) gain bound K is marked by a dotted line at K, not dropped; the
+    points are joined by a line only when there are 3 or more (fewer show no curve).
+    """
     pts = [p for p in points if p.get("feasible") and np.isfinite(p.get("mu", np.nan))]
+    bad = [p for p in points if p not in pts and p.get("gain_bound") is not None]
     with plt.rc_context(STYLE):
-        fig, ax = plt.subplots(figsize=(4.8, 3.4))
+        fig, ax = plt.subplots(figsize=(4.8, 3.4), layout="constrained")
         if pts:
             g = [p["max_gain"] for p in pts]
             mu = [p["mu"] for p in pts]
-            ax.loglog(g, mu, marker="o", color="tab:blue")
+            ax.loglog(g, mu, marker="o", color="tab:blue",
+                      linestyle="-" if len(pts) >= 3 else "none", label="feasible")
             for p in pts:
                 ax.annotate(f"K={p['gain_bound']:g}", (p["max_gain"], p["mu"]), fontsize=7,
                             textcoords="offset points", xytext=(4, 4))
+        for j, p in enumerate(bad):
+            ax.axvline(p["gain_bound"], color="tab:red", linestyle=":",
+                       label="infeasible K" if j == 0 else None)
+            ax.annotate(f"K={p['gain_bound']:g}: {p.get('status', 'infeasible')}",
+                        (p["gain_bound"], 0.95), xycoords=("data", "axes fraction"),
+                        rotation=90, fontsize=7, color="tab:red", ha="right", va="top")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        if pts or bad:
+            ax.legend(loc="best")
         ax.set_xlabel("largest gain entry max |L_j| [-]")
         ax.set_ylabel(r"H$_\infty$ level $\mu$ [-]")
         ax.set_title(r"Gain-bounded Theorem 1: $\mu$ vs gain size")

@@ -3,8 +3,10 @@
 ``reproduce(config, out_dir)`` runs the stages in order, each timed and reported; a stage that
 fails (an infeasible design, say) is recorded as failed in the tables and the rest still runs.
 Outputs in ``out_dir``: table1.md, table2.md, table2.csv, results.json (every number, the full
-configuration, package versions, seeds, stage timings) and the figures (PNG and PDF). Files are
-written atomically, so an interrupted run never leaves a corrupt results.json.
+configuration, package versions, seeds, stage timings), the figures (PNG and PDF) and
+manifest.json, written last (``jaxobs.study.output``): the files are staged and moved into place
+only when the run is complete, so an interrupted or killed run leaves an earlier result intact.
+A first Ctrl-C stops the run at the next stage or chunk of seeds (``jaxobs._signals``).
 """
 
 from __future__ import annotations
@@ -13,40 +15,19 @@ import dataclasses
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from importlib import metadata
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from jaxobs._validation import JaxobsError
+from jaxobs._signals import check_interrupt, signal_hook
 from jaxobs.design.io import write_json_atomic
 from jaxobs.study.config import StudyConfig
+from jaxobs.study.output import ResultSet, check_output_dir
 
-
-def check_output_dir(out_dir: str | os.PathLike) -> Path:
-    """Create ``out_dir`` if needed and prove it writable, before any work is done."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise JaxobsError(f"--out: {str(out)!r} exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=out, prefix=".write-test-")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise JaxobsError(f"--out: cannot write to {str(out)!r}: {exc.strerror or exc}") from None
-    return out
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+__all__ = ["StageLog", "check_output_dir", "package_versions", "reproduce"]
 
 
 def package_versions() -> dict[str, str]:
@@ -61,18 +42,33 @@ def package_versions() -> dict[str, str]:
 
 
 class StageLog:
-    """Times stages, reports progress, and keeps failures instead of raising them."""
+    """Times stages, reports progress (with an ETA inside chunked stages), keeps failures instead
+    of raising them, and stops at a stage or chunk boundary after a Ctrl-C."""
 
-    def __init__(self, progress: Callable[[str], None]):
+    def __init__(self, progress: Callable[[str], None], total: int | None = None):
         self.progress = progress
+        self.total = total
         self.timings: dict[str, float] = {}
         self.failures: dict[str, str] = {}
+        self._t0 = time.perf_counter()
+
+    def chunk_done(self, done: int, total: int) -> None:
+        """Progress callback of a chunked stage: seeds done, time so far, time left."""
+        check_interrupt()
+        if done < total:
+            spent = time.perf_counter() - self._t0
+            left = spent / max(done, 1) * (total - done)
+            self.progress(f"    {done}/{total} seeds in {spent:.0f} s, about {left:.0f} s left")
 
     def run(self, name: str, fn: Callable[[], Any], *, required: bool = False):
-        self.progress(f"[{len(self.timings) + 1}] {name} ...")
-        t0 = time.perf_counter()
+        check_interrupt()
+        of = f"/{self.total}" if self.total else ""
+        self.progress(f"[{len(self.timings) + 1}{of}] {name} ...")
+        signal_hook(name)
+        t0 = self._t0 = time.perf_counter()
         try:
             value = fn()
+            check_interrupt()
         except Exception as exc:  # a failed stage is reported, the study goes on
             dt = time.perf_counter() - t0
             self.timings[name] = dt
@@ -88,19 +84,46 @@ class StageLog:
         return value
 
 
+
 def _windows(cfg: StudyConfig) -> list[tuple[float, float]]:
     return [tuple(map(float, w)) for w in cfg.scenario.windows]
 
 
+def stage_count(cfg: StudyConfig) -> int:
+    """How many stages ``reproduce`` runs for ``cfg``."""
+    from jaxobs.study.stages import estimator_rows
+
+    return 3 + len(cfg.design.methods) + len(estimator_rows(cfg)) + int(cfg.figures)
+
+
 def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
               progress: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run the study ``cfg`` and write its outputs to ``out_dir``; returns the results dict."""
+    """Run the study ``cfg`` and write its outputs to ``out_dir``; returns the results dict.
+
+    The outputs appear in ``out_dir`` only when the run completes (see the module docstring).
+    """
+    out = check_output_dir(out_dir)
+    files = ResultSet(out)
+    try:
+        results = _run_stages(cfg, files, progress)
+        manifest = files.commit(_jsonable(results["config"]))
+    except BaseException:
+        files.abandon()
+        raise
+    if manifest["removed"]:
+        progress(f"removed {len(manifest['removed'])} file(s) of an earlier run: "
+                 + ", ".join(manifest["removed"]))
+    return results
+
+
+def _run_stages(cfg: StudyConfig, files: ResultSet, progress) -> dict[str, Any]:
+    from jaxobs.design.io import save_design
     from jaxobs.metrics import window_label
     from jaxobs.study import stages
     from jaxobs.study.tables import table2_csv, table2_markdown
 
-    out = check_output_dir(out_dir)
-    log = StageLog(progress)
+    stage = files.stage
+    log = StageLog(progress, stage_count(cfg))
     t_start = time.perf_counter()
     import jax
 
@@ -136,17 +159,15 @@ def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
     sweep = log.run("gain trade-off sweep", lambda: stages.tradeoff(cfg, inputs)) or []
     results["table1"] = table1
     results["tradeoff"] = sweep
-    write_text_atomic(out / "table1.md", stages.table1_text(table1, sweep, cfg.design.sigma))
+    files.write_text("table1.md", stages.table1_text(table1, sweep, cfg.design.sigma))
     for (method, k), d in designs.items():
-        from jaxobs.design.io import save_design
-
-        save_design(d, out / f"design_{method}_{'printed' if k is None else f'K{k:g}'}.json")
+        save_design(d, stage / f"design_{method}_{'printed' if k is None else f'K{k:g}'}.json")
 
     rows, single = [], {}
     for row in stages.estimator_rows(cfg):
         name = f"estimator {row.label}"
         res = log.run(name, lambda r=row: stages.run_row(cfg, r, scenario, truth, designs,
-                                                           windows))
+                                                           windows, progress=log.chunk_done))
         if res is None:
             rows.append({"row": row.key, "label": row.label, "status": "failed: "
                          + log.failures[name], "seeds": row.seeds})
@@ -155,18 +176,18 @@ def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
         rows.append(summary)
         single[row.key] = single_run
     results["table2"] = rows
-    write_text_atomic(out / "table2.md", table2_markdown(rows, labels))
-    write_text_atomic(out / "table2.csv", table2_csv(rows, labels))
+    files.write_text("table2.md", table2_markdown(rows, labels))
+    files.write_text("table2.csv", table2_csv(rows, labels))
 
     if cfg.figures:
-        figs = log.run("figures", lambda: stages.figures(cfg, out, truth, single, rows, sweep,
+        figs = log.run("figures", lambda: stages.figures(cfg, stage, truth, single, rows, sweep,
                                                          labels))
         results["figures"] = figs or []
     results["stage_seconds"] = log.timings
     results["failed_stages"] = log.failures
     results["total_seconds"] = time.perf_counter() - t_start
-    write_json_atomic(out / "results.json", _jsonable(results))
-    progress(f"study finished in {results['total_seconds']:.1f} s -> {out}"
+    write_json_atomic(stage / "results.json", _jsonable(results))
+    progress(f"study finished in {results['total_seconds']:.1f} s -> {files.out}"
              + (f" ({len(log.failures)} stage(s) failed)" if log.failures else ""))
     return results
 

@@ -32,7 +32,13 @@ def simulate_truth(cfg: StudyConfig, scenario):
     from jaxobs.simulate import simulate
 
     traj = simulate(scenario, cfg.seeds.count)
-    traj.x.block_until_ready()
+    finite = np.all(np.isfinite(np.asarray(traj.x)), axis=(1, 2))
+    if not finite.all():  # no row could be scored against it
+        bad = np.flatnonzero(~finite)
+        raise JaxobsError(
+            f"the truth diverged (NaN or inf) in {bad.size} of {finite.size} seeds (first: "
+            f"seed {bad[0]}) from scenario.x0 = {list(cfg.scenario.x0)}: check the study's "
+            "[scenario] keys")
     return traj
 
 
@@ -187,8 +193,9 @@ def estimator_rows(cfg: StudyConfig) -> list[Row]:
 
 
 def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
-            windows) -> tuple[dict, dict]:
-    """Run one estimator row over its seeds: (Table 2 summary dict, seed single-run arrays)."""
+            windows, progress=None) -> tuple[dict, dict]:
+    """Run one estimator row over its seeds: (Table 2 summary dict, seed single-run arrays);
+    ``progress(done, total)`` after each chunk of seeds."""
     from jaxobs.metrics import error_summary
     from jaxobs.study.montecarlo import run_estimator_on_truth
 
@@ -215,7 +222,8 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
     if row.key.startswith("mhe"):
         name = "mhe"
     t_hat, x_hat, extra = run_estimator_on_truth(
-        name, scenario, truth.t, y, truth.u, design=design, study=cfg, **row.options)
+        name, scenario, truth.t, y, truth.u, design=design, study=cfg, progress=progress,
+        **row.options)
     idx = np.searchsorted(np.asarray(truth.t), np.asarray(t_hat) - 1e-12)
     xt = np.asarray(x)[:, idx]
     summary = error_summary(np.asarray(t_hat), xt, np.asarray(x_hat), windows)

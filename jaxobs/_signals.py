@@ -1,0 +1,68 @@
+"""Ctrl-C without crashes: SIGINT deferred to safe points, and a test hook that sends signals.
+
+Why: a ``KeyboardInterrupt`` raised while XLA compiles (the compile runs on an XLA worker thread,
+the main thread waits for it) unwinds the main thread at once; the interpreter then exits and
+tears down the XLA client while the worker thread still uses it, and the process segfaults
+(``xla::ifrt::SingleDeviceSharding::Create`` on a freed device, seen in the EKF (continuous-
+discrete) stage, whose compile takes seconds). Inside ``deferred_sigint()`` the first Ctrl-C only
+sets a flag; ``check_interrupt()`` raises ``KeyboardInterrupt`` at the next safe point (between
+stages, between chunks of seeds), when no XLA work is in flight. A second Ctrl-C ends the process
+at once with ``os._exit(130)``, which skips the teardown that crashes; files are written by rename,
+so nothing half-written is left in place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+
+#: Test hook: "POINT:SIGNAL" (e.g. "estimator EKF (continuous-discrete):INT", "figure file:KILL")
+#: makes ``signal_hook(POINT)`` send SIGNAL to this process. Read by ``jaxobs.study``.
+HOOK_ENV = "JAXOBS_TEST_SIGNAL"
+
+_state = {"requested": False, "active": False}
+
+
+def _handler(signum, frame):
+    if _state["requested"]:
+        sys.stderr.write("\ninterrupted again: stopping now\n")
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(130)
+    _state["requested"] = True
+    sys.stderr.write("\ninterrupt: stopping after the current step (Ctrl-C again to stop now)\n")
+    sys.stderr.flush()
+
+
+@contextlib.contextmanager
+def deferred_sigint():
+    """Within the block a first SIGINT is only recorded (see ``check_interrupt``)."""
+    if threading.current_thread() is not threading.main_thread() or _state["active"]:
+        yield  # signal handlers can only be set from the main thread
+        return
+    previous = signal.signal(signal.SIGINT, _handler)
+    _state.update(requested=False, active=True)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        _state.update(requested=False, active=False)
+
+
+def check_interrupt() -> None:
+    """Raise ``KeyboardInterrupt`` if a SIGINT arrived inside ``deferred_sigint()``."""
+    if _state["requested"]:
+        raise KeyboardInterrupt
+
+
+def signal_hook(point: str) -> None:
+    """Send the signal that ``$JAXOBS_TEST_SIGNAL`` names for ``point`` (tests only)."""
+    spec = os.environ.get(HOOK_ENV)
+    if not spec:
+        return
+    where, _, name = spec.rpartition(":")
+    if where == point:
+        os.kill(os.getpid(), getattr(signal, f"SIG{name.upper()}"))
