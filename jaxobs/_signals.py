@@ -19,8 +19,9 @@ import signal
 import sys
 import threading
 
-#: Test hook: "POINT:SIGNAL" (e.g. "estimator EKF (continuous-discrete):INT", "figure file:KILL")
-#: makes ``signal_hook(POINT)`` send SIGNAL to this process. Read by ``jaxobs.study``.
+#: Test hook: "POINT:SIGNAL[:DELAY]" (e.g. "estimator EKF (continuous-discrete):INT:0.5",
+#: "figure file:KILL") makes ``signal_hook(POINT)`` send SIGNAL to this process (after DELAY
+#: seconds, from a timer thread, so that it lands inside the work). Read by ``jaxobs.study``.
 HOOK_ENV = "JAXOBS_TEST_SIGNAL"
 
 _state = {"requested": False, "active": False}
@@ -63,6 +64,13 @@ def signal_hook(point: str) -> None:
     spec = os.environ.get(HOOK_ENV)
     if not spec:
         return
-    where, _, name = spec.rpartition(":")
-    if where == point:
-        os.kill(os.getpid(), getattr(signal, f"SIG{name.upper()}"))
+    parts = spec.split(":")
+    delay = parts.pop() if parts[-1].replace(".", "", 1).isdigit() else None
+    name = parts.pop()
+    if ":".join(parts) != point:
+        return
+    sig = getattr(signal, f"SIG{name.upper()}")
+    if delay is None:
+        os.kill(os.getpid(), sig)
+    else:
+        threading.Timer(float(delay), os.kill, (os.getpid(), sig)).start()

@@ -1,0 +1,108 @@
+"""`jaxobs reproduce` interrupted: Ctrl-C in every stage, SIGKILL while figures are written.
+
+The signals are sent by the study's own test hook ($JAXOBS_TEST_SIGNAL, ``jaxobs._signals``) at a
+stage's start (or inside it, after a delay), not by sleeping and guessing. The runs share a
+persistent XLA cache so each stage compiles once (a tiny study: 2 seeds, 0.2 s).
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = """
+estimators = ["ekf-cd"]
+[seeds]
+count = 2
+mhe_fine = 1
+[bounds]
+seeds = 2
+[design]
+methods = ["nlpv"]
+sweep = [10.0]
+[scenario]
+t_final = 0.2
+windows = [[0.0, 0.2]]
+"""
+# In one process: a complete run under umask 027 (the earlier result), then one run interrupted
+# in each stage; the EKF (continuous-discrete) one last, its SIGINT sent 0.3 s into the stage,
+# then the process exits (where an interrupted XLA compile used to segfault).
+DRIVER = r"""
+import json, os, sys
+from pathlib import Path
+from jaxobs.cli import main
+from jaxobs.study.output import file_entry, read_manifest
+cfg, out = sys.argv[1], Path(sys.argv[2])
+os.umask(0o027)
+assert main(["reproduce", "--quiet", "--config", cfg, "--out", str(out)]) == 0
+before = read_manifest(out)
+modes = {p.name: p.stat().st_mode & 0o777 for p in out.iterdir()}
+stages = list(json.loads((out / "results.json").read_text())["stage_seconds"])
+last = "estimator EKF (continuous-discrete)"
+runs = {}
+for name in [s for s in stages if s != last] + [last]:
+    os.environ["JAXOBS_TEST_SIGNAL"] = f"{name}:INT" + (":0.3" if name == last else "")
+    code = main(["reproduce", "--quiet", "--config", cfg, "--out", str(out)])
+    runs[name] = {"code": code, "files": sorted(p.name for p in out.iterdir()),
+                  "intact": all(file_entry(out / n) == e for n, e in before["files"].items())}
+print(json.dumps({"stages": stages, "runs": runs, "modes": modes,
+                  "files": sorted(before["files"])}))
+"""
+
+
+@pytest.fixture(scope="module")
+def interrupted(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("interrupts")
+    cfg = tmp / "tiny.toml"
+    cfg.write_text(TINY)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(tmp / "xla"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.pop("JAXOBS_TEST_SIGNAL", None)
+    out = tmp / "out"
+    proc = subprocess.run([sys.executable, "-c", DRIVER, str(cfg), str(out)], env=env,
+                          capture_output=True, text=True, cwd=tmp)
+    return proc, cfg, out, env
+
+
+def test_sigint_in_every_stage_exits_130_and_leaves_the_earlier_result(interrupted):
+    proc, _, _, _ = interrupted
+    assert proc.returncode == 0, proc.stderr[-2000:]  # no crash at exit (was -11)
+    rep = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(rep["stages"]) == 6 and "figures" in rep["stages"]
+    assert set(rep["runs"]) == set(rep["stages"])
+    complete = sorted(rep["files"] + ["manifest.json"])
+    assert any(f.startswith("states_") for f in complete)
+    for name, run in rep["runs"].items():
+        # exit 130, the earlier files unchanged, nothing new or partial (no staging folder)
+        assert (run["code"], run["intact"], run["files"]) == (130, True, complete), name
+    assert "Traceback" not in proc.stderr
+
+
+def test_outputs_have_the_umask_mode(interrupted):
+    proc, _, _, _ = interrupted
+    modes = json.loads(proc.stdout.strip().splitlines()[-1])["modes"]
+    assert modes and all(m == 0o640 for m in modes.values()), modes
+
+
+def test_sigkill_while_writing_figures_leaves_the_earlier_figures(interrupted):
+    from jaxobs.study.output import file_entry, read_manifest
+
+    proc, cfg, out, env = interrupted
+    assert proc.returncode == 0
+    before = read_manifest(out)
+    kill = subprocess.run([sys.executable, "-m", "jaxobs", "reproduce", "--quiet", "--config",
+                           str(cfg), "--out", str(out)],
+                          env=dict(env, JAXOBS_TEST_SIGNAL="figure file:KILL"),
+                          capture_output=True, text=True)
+    assert kill.returncode == -9, kill.stderr[-2000:]
+    visible = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert visible == sorted([*before["files"], "manifest.json"])
+    for name, entry in before["files"].items():
+        assert file_entry(out / name) == entry, name  # no 0-byte or new figure in place
+    staged = [p for p in out.iterdir() if p.name.startswith(".jaxobs-staging-")]
+    assert len(staged) == 1 and any(p.suffix == ".png" for p in staged[0].iterdir())
