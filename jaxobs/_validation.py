@@ -6,6 +6,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+#: The most time steps a grid may have (the compiled loops count steps in int32).
+MAX_STEPS = 2**31 - 1
+
 
 class JaxobsError(ValueError):
     """Bad input or an unusable result (infeasible design, malformed file, ...).
@@ -28,9 +31,16 @@ def check_shape(name: str, value, expected: Sequence[int | None]) -> np.ndarray 
 
 
 def check_positive(name: str, value: float) -> float:
-    if not np.isfinite(value) or value <= 0:
+    """``value`` as a float; raise unless it is a positive finite real number (not a string)."""
+    if isinstance(value, (str, bytes, bool)) or not np.isscalar(value) and np.ndim(value) != 0:
         raise JaxobsError(f"{name}: expected a positive finite number, got {value!r}")
-    return float(value)
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise JaxobsError(f"{name}: expected a positive finite number, got {value!r}") from None
+    if not np.isfinite(x) or x <= 0:
+        raise JaxobsError(f"{name}: expected a positive finite number, got {value!r}")
+    return x
 
 
 def check_choice(name: str, value: str, choices: Sequence[str]) -> str:
@@ -57,9 +67,13 @@ def check_pd(name: str, matrix, *, semidefinite: bool = False) -> np.ndarray:
 
 
 def steps_for(dt: float, t_final: float, *, dt_name: str = "dt", t_name: str = "t_final") -> int:
-    """Number of steps N with N * dt == t_final; raise unless it is a whole number."""
-    check_positive(dt_name, dt)
-    check_positive(t_name, t_final)
+    """Number of steps N with N * dt == t_final; raise unless it is a whole number (and fits the
+    int32 step counters of the compiled loops)."""
+    dt = check_positive(dt_name, dt)
+    t_final = check_positive(t_name, t_final)
+    if t_final / dt > MAX_STEPS:
+        raise JaxobsError(f"{dt_name}: {dt:g} gives {t_final / dt:.3g} steps over {t_name}="
+                          f"{t_final:g}, expected at most {MAX_STEPS} steps")
     n = round(t_final / dt)
     if n < 1 or abs(n * dt - t_final) > 1e-9 * max(1.0, t_final):
         raise JaxobsError(

@@ -39,7 +39,13 @@ def empirical_bounds(
     if not np.all(np.isfinite(flat)):
         raise JaxobsError("x: holds NaN or inf (a diverged trajectory gives no bounds)")
     n = flat.shape[1]
+    if embedding is not None and n != embedding.system.n_states:
+        raise JaxobsError(f"x: expected {embedding.system.n_states} states (the last axis) for "
+                          f"the embedding {', '.join(embedding.theta_names) or '(no theta)'}, "
+                          f"got shape {x.shape}")
     names = list(state_names or (f"x{i + 1}" for i in range(n)))
+    if len(names) != n:
+        raise JaxobsError(f"state_names: expected {n} names, got {len(names)}")
     out: dict[str, tuple[float, float]] = {}
     if embedding is not None:
         scheduling = embedding.scheduling

@@ -26,3 +26,11 @@ def test_bounds_errors():
     x[0, 1, 2] = np.nan
     with pytest.raises(JaxobsError, match="NaN"):
         empirical_bounds(x)
+
+
+def test_bounds_refuse_data_of_another_system():
+    pendulum = np.zeros((2, 11, 2))  # (S, N+1, n=2) against the arm's 4 states
+    with pytest.raises(JaxobsError, match=r"x: expected 4 states .* got shape \(2, 11, 2\)"):
+        empirical_bounds(pendulum, arm_nlpv())
+    with pytest.raises(JaxobsError, match="state_names: expected 4 names, got 2"):
+        empirical_bounds(np.zeros((11, 4)), state_names=["a", "b"])

@@ -12,26 +12,25 @@ from jaxobs._validation import JaxobsError
 def add_scenario_arguments(p: argparse.ArgumentParser, *, noise_choices=("paper", "sde", "none")):
     """--seeds, --dt, --t-final, --noise, --noise-maps: the paper's scenario by default."""
     p.add_argument("--seeds", type=int, default=1, help="number of noise seeds (0..N-1)")
-    p.add_argument("--dt", type=float, default=0.001, help="sample time [s] (default 0.001)")
-    p.add_argument("--t-final", type=float, default=15.0, help="final time [s] (default 15)")
-    p.add_argument("--noise", default="paper",
-                   help=f"noise convention: {', '.join(noise_choices)} (default paper)")
+    p.add_argument("--dt", type=float, default=0.001, help="sample time [s]")
+    p.add_argument("--t-final", type=float, default=15.0, help="final time [s]")
+    p.add_argument("--noise", default="paper", choices=noise_choices,
+                   help="noise convention (README: Noise conventions)")
     p.add_argument("--noise-maps", default="separate", choices=("separate", "shared"),
                    help="separate process/measurement noise (EKF section) or one shared scalar "
                         "(NLPV section)")
-    p.add_argument("--variance", type=float, default=0.1, help="noise variance (default 0.1)")
+    p.add_argument("--variance", type=float, default=0.1, help="noise variance")
 
 
 def scenario_from_args(args, *, noise_choices=("paper", "sde", "none")):
-    from jaxobs._validation import check_choice, check_positive
+    from jaxobs._validation import check_choice, steps_for
     from jaxobs.simulate import paper_scenario
 
     check_choice("--noise", args.noise, noise_choices)
     if args.seeds < 1:
         raise JaxobsError(f"--seeds: expected at least 1, got {args.seeds}")
-    check_positive("--dt", args.dt)
-    check_positive("--t-final", args.t_final)
-    if args.variance < 0:
+    steps_for(args.dt, args.t_final, dt_name="--dt", t_name="--t-final")
+    if not args.variance >= 0 or args.variance == float("inf"):
         raise JaxobsError(f"--variance: expected a non-negative number, got {args.variance}")
     try:
         return paper_scenario(noise=args.noise, dt=args.dt, t_final=args.t_final,

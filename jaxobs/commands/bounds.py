@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from jaxobs._validation import JaxobsError
 from jaxobs.commands._common import add_scenario_arguments, check_writable, scenario_from_args
 
 
@@ -29,6 +30,8 @@ def compute_bounds(scenario, seeds: int, margin: float) -> dict:
 def run(args) -> int:
     from jaxobs.design.io import write_json_atomic
 
+    if not 0 <= args.margin < float("inf"):  # before the simulation
+        raise JaxobsError(f"--margin: expected a non-negative number, got {args.margin}")
     out = check_writable(args.out) if args.out else None
     bounds = compute_bounds(scenario_from_args(args), args.seeds, args.margin)
     data = {k: [lo, hi] for k, (lo, hi) in bounds.items()}

@@ -1,7 +1,7 @@
 """Run an estimator over many noise seeds of the paper scenario and save the error statistics.
 
-    jaxobs montecarlo --estimator {nlpv,ekf,ekf-cd} --seeds N [--dt DT] [--t-final T]
-                      [--noise {paper,sde}] [--design design.json] --out mc.json
+    jaxobs montecarlo --estimator {nlpv,ekf,ekf-cd,ukf,iekf,mhe} --seeds N [--dt DT]
+                      [--t-final T] [--noise {paper,sde}] [--design design.json] --out mc.json
 
 The JSON holds estimator, seeds, dt, t_final, noise, windows ({"0-15": {mean, std, median}, ...}:
 per-state L2 errors over seeds), diverged (count), wall_seconds, ns_per_seed_step. Noise maps
@@ -27,7 +27,9 @@ def add_arguments(p):
     p.add_argument("--design", default=None, metavar="FILE",
                    help="design JSON for nlpv (`jaxobs design --out`); default: Theorem 1 with "
                         "gains bounded by 100, computed on the fly")
-    p.add_argument("--solver", default=None,
+    from jaxobs.estimators.ekf import SOLVERS
+
+    p.add_argument("--solver", default=None, choices=tuple(SOLVERS),
                    help="diffrax solver of nlpv / ekf-cd between samples (default tsit5)")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
                    help=f"seeds simulated and estimated at a time (default {DEFAULT_CHUNK}; "
@@ -67,6 +69,9 @@ def run(args) -> int:
     if args.noise_maps is None:
         args.noise_maps = "shared" if args.estimator == "nlpv" else "separate"
     scenario = scenario_from_args(args, noise_choices=("paper", "sde"))
+    if args.variance == 0 and args.estimator != "nlpv":
+        raise JaxobsError(f"--variance: expected a positive number for {args.estimator} (its "
+                          "noise statistics come from it), got 0")
     interactive = sys.stdout.isatty()
     design, design_source = None, None
     if args.design is not None:

@@ -39,7 +39,10 @@ def run(args) -> int:
     from jaxobs.study.reproduce import check_output_dir, reproduce
 
     say = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
-    cfg = load_study(args.config)
+    try:
+        cfg = load_study(args.config)
+    except JaxobsError as exc:
+        raise JaxobsError(f"--config: {exc}" if args.config else str(exc)) from None
     study = cfg
     if args.quick:
         cfg = quick(cfg)

@@ -7,7 +7,12 @@ Starts from the paper's weights (l0 = I, arrival 100 I, process 200 I, measureme
 on the log-weights (arrival, process, measurement) over the training seeds 0..N-1 of the paper's
 scenario, and evaluates both weight sets on the held-out seeds N..N+M-1. Writes the JSON and a
 plot of the loss history (<out stem>_loss.png / .pdf) next to it; progress per step on stderr
-when it is a terminal.
+when it is a terminal (not with --quiet).
+
+The JSON holds baseline_weights and tuned_weights (and tuned_log_weights), train_loss (the
+history), test_loss (baseline, tuned, reduction, seeds_improved), test_l2, test_loss_per_seed,
+test_diverged, test_convergence, train_convergence, seconds, settings, stopped (why it stopped)
+and figures (the loss plot's file names).
 """
 
 from __future__ import annotations
@@ -72,7 +77,7 @@ def run(args) -> int:
     config = MHEConfig(mhe_dt=args.mhe_dt, horizon=args.horizon)
 
     progress = None
-    if sys.stderr.isatty():
+    if sys.stderr.isatty() and not args.quiet:
         def progress(r):
             print(f"\rstep {r.step}/{r.steps}  training loss {r.loss:.5f}  {r.seconds:.0f} s",
                   end="", file=sys.stderr, flush=True)

@@ -249,6 +249,8 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
     if not cfg.estimators:
         raise JaxobsError(f"{src}: key 'estimators' expected at least one of {ESTIMATOR_ROWS}, "
                           "got []")
+    if not all(abs(v) < float("inf") for v in sc.x0):
+        raise JaxobsError(f"{src}: key 'scenario.x0' expected finite numbers, got {sc.x0}")
     if len(sc.x0) != 4:
         raise JaxobsError(f"{src}: key 'scenario.x0' expected 4 numbers (the arm's q1, q2, "
                           f"q1-dot, q2-dot), got {len(sc.x0)}")

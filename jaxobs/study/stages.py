@@ -32,13 +32,21 @@ def simulate_truth(cfg: StudyConfig, scenario):
     from jaxobs.simulate import simulate
 
     traj = simulate(scenario, cfg.seeds.count)
-    finite = np.all(np.isfinite(np.asarray(traj.x)), axis=(1, 2))
+    x = np.asarray(traj.x)
+    finite = np.all(np.isfinite(x), axis=(1, 2))
     if not finite.all():  # no row could be scored against it
         bad = np.flatnonzero(~finite)
         raise JaxobsError(
             f"the truth diverged (NaN or inf) in {bad.size} of {finite.size} seeds (first: "
             f"seed {bad[0]}) from scenario.x0 = {list(cfg.scenario.x0)}: check the study's "
             "[scenario] keys")
+    # an L2 error between two states this large would overflow float64: none could be measured
+    limit = np.sqrt(np.finfo(float).max / x.shape[1]) / 2
+    if np.max(np.abs(x)) > limit:
+        raise JaxobsError(
+            f"the truth reaches |x| = {np.max(np.abs(x)):.3g} (more than {limit:.3g}, where "
+            f"errors overflow float64) from scenario.x0 = {list(cfg.scenario.x0)}: check the "
+            "study's [scenario] keys")
     return traj
 
 
