@@ -70,7 +70,7 @@ def save(fig, out_dir: Path, name: str) -> list[str]:
 
 def states_figure(t, x, t_hat, x_hat, title: str, state_labels=None):
     """True (t (N+1,), x (N+1, n)) against estimated (t_hat, x_hat) states, one panel a state;
-    the legend sits above the panels, clear of the curves."""
+    the legend sits below the panels, clear of the curves and the title."""
     n = x.shape[1]
     labels = state_labels or _labels(n, STATE_LABELS, "x")
     with plt.rc_context(STYLE):
@@ -82,7 +82,7 @@ def states_figure(t, x, t_hat, x_hat, title: str, state_labels=None):
             ax.plot(t_hat, x_hat[:, i], color="tab:red", linestyle="--", label="estimate")
             ax.set_ylabel(labels[i])
         fig.suptitle(title)
-        fig.legend(*axes[0].get_legend_handles_labels(), loc="outside upper right", ncols=2)
+        fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=2)
         axes[-1].set_xlabel("time [s]")
     return fig
 
@@ -109,10 +109,16 @@ def distribution_figure(per_seed: dict[str, np.ndarray], window: str, error_labe
     names = list(per_seed)
     n = next(iter(per_seed.values())).shape[1]
     labels = error_labels or _labels(n, L2_LABELS, "x")
+    cols = min(n, 2)
+    rows = -(-n // cols)
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(1, n, figsize=(max(1.9, 0.45 * len(names) + 0.6) * n + 1.0,
-                                                3.4), sharey=True, layout="constrained")
-        for i, ax in enumerate(np.atleast_1d(axes)):
+        fig, axes = plt.subplots(rows, cols, figsize=((0.32 * len(names) + 0.9) * cols + 0.6,
+                                                      2.9 * rows), sharey=True,
+                                 layout="constrained", squeeze=False)
+        for i, ax in enumerate(axes.flat):
+            if i >= n:
+                ax.set_visible(False)
+                continue
             data = [np.asarray(per_seed[k])[:, i] for k in names]
             data = [d[np.isfinite(d)] for d in data]
             ax.boxplot(data, tick_labels=names, showfliers=True, flierprops={"markersize": 2})
@@ -122,7 +128,8 @@ def distribution_figure(per_seed: dict[str, np.ndarray], window: str, error_labe
             for tick in ax.get_xticklabels():
                 tick.set_horizontalalignment("right")
                 tick.set_rotation_mode("anchor")
-        np.atleast_1d(axes)[0].set_ylabel(f"L2 error on {window} s (unit in panel title)")
+        for ax in axes[:, 0]:
+            ax.set_ylabel(f"L2 error on {window} s")
         fig.suptitle(f"Distribution over seeds ({window} s)", fontsize=9)
     return fig
 
