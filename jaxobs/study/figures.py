@@ -124,10 +124,7 @@ def distribution_figure(per_seed: dict[str, np.ndarray], window: str, error_labe
             ax.boxplot(data, tick_labels=names, showfliers=True, flierprops={"markersize": 2})
             ax.set_yscale("log")
             ax.set_title(labels[i])
-            ax.tick_params(axis="x", rotation=60)
-            for tick in ax.get_xticklabels():
-                tick.set_horizontalalignment("right")
-                tick.set_rotation_mode("anchor")
+            ax.tick_params(axis="x", rotation=90)  # upright names never overlap
         for ax in axes[:, 0]:
             ax.set_ylabel(f"L2 error on {window} s")
         fig.suptitle(f"Distribution over seeds ({window} s)", fontsize=9)
