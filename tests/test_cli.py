@@ -49,3 +49,23 @@ def test_cli_errors_are_one_line(args, needle):
     assert proc.returncode != 0
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_version_and_help_texts(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith("jaxobs ")
+    helps = {}
+    for cmd in ("simulate", "bounds", "design", "montecarlo", "reproduce", "tune-mhe"):
+        with pytest.raises(SystemExit):
+            main([cmd, "--help"])
+        helps[cmd] = " ".join(capsys.readouterr().out.split())
+        assert "exit codes:" in helps[cmd] and "130 interrupted" in helps[cmd], cmd
+        assert "--quiet" in helps[cmd], cmd
+    mc = helps["montecarlo"]
+    assert "{nlpv,ekf,ekf-cd,ukf,iekf,mhe}" in mc and "ns_per_seed_step" in mc  # the docstring
+    assert "number of noise seeds (0..N-1) (default: 1000)" in mc
+    assert "{euler,heun,midpoint,ralston,bosh3,tsit5,dopri5}" in mc and "{paper,sde}" in mc
+    assert "(default: 0.0)" in helps["bounds"] and "(default: 10000)" in helps["design"]
+    assert "manifest.json" in helps["reproduce"] and "test_loss" in helps["tune-mhe"]
+    assert "(default: results)" in helps["reproduce"]
