@@ -53,3 +53,17 @@ def check_writable(path: str | os.PathLike, what: str = "--out") -> Path:
     except OSError as exc:
         raise JaxobsError(f"{what}: cannot create directory {str(parent)!r}: {exc}") from None
     return path
+
+
+def check_mhe_flags(dt: float, mhe_dt: float, horizon: int) -> None:
+    """--mhe-dt (positive, a whole multiple of --dt) and --horizon (>= 1), before any work."""
+    from jaxobs.estimators.mhe import samples_per_mhe_step
+
+    if not mhe_dt > 0 or mhe_dt == float("inf"):
+        raise JaxobsError(f"--mhe-dt: expected a positive sample time, got {mhe_dt:g}")
+    if horizon < 1:
+        raise JaxobsError(f"--horizon: expected at least 1, got {horizon}")
+    try:
+        samples_per_mhe_step(dt, mhe_dt)
+    except JaxobsError as exc:
+        raise JaxobsError(str(exc).replace("mhe_dt", "--mhe-dt")) from None

@@ -14,7 +14,12 @@ from __future__ import annotations
 
 import sys
 
-from jaxobs.commands._common import add_scenario_arguments, check_writable, scenario_from_args
+from jaxobs.commands._common import (
+    add_scenario_arguments,
+    check_mhe_flags,
+    check_writable,
+    scenario_from_args,
+)
 
 
 def add_arguments(p):
@@ -86,6 +91,7 @@ def run(args) -> int:
         design_source = "computed: Theorem 1 with gain bound 100 (default_design)"
     options = {} if args.solver is None else {"solver": args.solver}
     if args.estimator == "mhe":
+        check_mhe_flags(args.dt, args.mhe_dt, args.horizon)
         if args.solver is not None:
             raise JaxobsError("--solver: applies to nlpv and ekf-cd, not mhe")
         options = {"mhe_dt": args.mhe_dt, "horizon": args.horizon}

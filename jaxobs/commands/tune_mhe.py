@@ -50,30 +50,23 @@ def _settings(args) -> dict:
             raise JaxobsError(f"{flag}: expected at least 1, got {out[key]}")
     if not args.lr > 0:
         raise JaxobsError(f"--lr: expected a positive learning rate, got {args.lr:g}")
-    if not args.mhe_dt > 0:
-        raise JaxobsError(f"--mhe-dt: expected a positive sample time, got {args.mhe_dt:g}")
-    if args.horizon < 1:
-        raise JaxobsError(f"--horizon: expected at least 1, got {args.horizon}")
     return out
 
 
 def run(args) -> int:
     from pathlib import Path
 
-    from jaxobs.commands._common import check_writable
+    from jaxobs.commands._common import check_mhe_flags, check_writable
     from jaxobs.design.io import write_json_atomic
-    from jaxobs.estimators.mhe import MHEConfig, samples_per_mhe_step
+    from jaxobs.estimators.mhe import MHEConfig
     from jaxobs.simulate import paper_scenario
     from jaxobs.study.figures import save
     from jaxobs.study.tuning import loss_figure, tune_mhe
 
     settings = _settings(args)
-    out = check_writable(args.out)
     scenario = paper_scenario()
-    try:
-        samples_per_mhe_step(scenario.dt, args.mhe_dt)
-    except JaxobsError as exc:
-        raise JaxobsError(str(exc).replace("mhe_dt", "--mhe-dt")) from None
+    check_mhe_flags(scenario.dt, args.mhe_dt, args.horizon)
+    out = check_writable(args.out)
     config = MHEConfig(mhe_dt=args.mhe_dt, horizon=args.horizon)
 
     progress = None
