@@ -7,7 +7,8 @@ tears down the XLA client while the worker thread still uses it, and the process
 discrete) stage, whose compile takes seconds). Inside ``deferred_sigint()`` the first Ctrl-C only
 sets a flag; ``check_interrupt()`` raises ``KeyboardInterrupt`` at the next safe point (between
 stages, between chunks of seeds), when no XLA work is in flight. A second Ctrl-C ends the process
-at once with ``os._exit(130)``, which skips the teardown that crashes; files are written by rename,
+at once with ``os._exit(130)`` (after removing the run's staging folder), which skips the teardown
+that crashes; files are written by rename,
 so nothing half-written is left in place.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -25,6 +27,14 @@ import threading
 HOOK_ENV = "JAXOBS_TEST_SIGNAL"
 
 _state = {"requested": False, "active": False}
+#: folders removed before a forced exit (a run's staging folder; see ``remove_on_forced_exit``)
+_scratch: set[str] = set()
+
+
+def remove_on_forced_exit(path, *, keep: bool = True) -> None:
+    """Register (``keep=True``) or forget a scratch folder to remove if a second Ctrl-C ends the
+    process at once."""
+    (_scratch.add if keep else _scratch.discard)(str(path))
 
 
 def _handler(signum, frame):
@@ -32,6 +42,8 @@ def _handler(signum, frame):
         sys.stderr.write("\ninterrupted again: stopping now\n")
         sys.stderr.flush()
         sys.stdout.flush()
+        for path in list(_scratch):
+            shutil.rmtree(path, ignore_errors=True)
         os._exit(130)
     _state["requested"] = True
     sys.stderr.write("\ninterrupt: stopping after the current step (Ctrl-C again to stop now)\n")

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from jaxobs._files import write_text_atomic
+from jaxobs._signals import remove_on_forced_exit
 from jaxobs._validation import JaxobsError
 
 MANIFEST = "manifest.json"
@@ -71,6 +72,7 @@ class ResultSet:
         for old in out.glob(STAGING_PREFIX + "*"):  # left by a killed run
             shutil.rmtree(old, ignore_errors=True)
         self.stage = Path(tempfile.mkdtemp(dir=out, prefix=STAGING_PREFIX))
+        remove_on_forced_exit(self.stage)
 
     def write_text(self, name: str, text: str) -> Path:
         path = self.stage / name
@@ -105,3 +107,4 @@ class ResultSet:
     def abandon(self) -> None:
         """Remove the staging folder (an interrupted or failed run)."""
         shutil.rmtree(self.stage, ignore_errors=True)
+        remove_on_forced_exit(self.stage, keep=False)
