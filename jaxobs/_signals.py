@@ -7,9 +7,8 @@ tears down the XLA client while the worker thread still uses it, and the process
 discrete) stage, whose compile takes seconds). Inside ``deferred_sigint()`` the first Ctrl-C only
 sets a flag; ``check_interrupt()`` raises ``KeyboardInterrupt`` at the next safe point (between
 stages, between chunks of seeds), when no XLA work is in flight. A second Ctrl-C ends the process
-at once with ``os._exit(130)`` (after removing the run's staging folder), which skips the teardown
-that crashes; files are written by rename,
-so nothing half-written is left in place.
+at once with ``os._exit(130)`` (after removing the run's staging folder), which skips the
+teardown that crashes; files are written by rename, so nothing half-written is left in place.
 """
 
 from __future__ import annotations
