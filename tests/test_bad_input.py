@@ -157,3 +157,16 @@ def test_api_numbers_given_as_strings_are_refused():
 
     with pytest.raises(JaxobsError, match="dt: expected a positive finite number, got '0.01'"):
         paper_scenario(dt="0.01")
+
+
+def test_api_a_drift_of_the_wrong_shape_is_refused():
+    import jax.numpy as jnp
+
+    import jaxobs
+
+    with pytest.raises(jaxobs.JaxobsError,
+                       match=r"drift: expected it to return shape \(2,\) .* got \(1,\)"):
+        jaxobs.ControlAffineSystem(lambda x: jnp.array([x[1]]), None, C=[[1.0, 0.0]])
+    with pytest.raises(jaxobs.JaxobsError, match=r"input_matrix: expected .*\(2, 1\)"):
+        jaxobs.ControlAffineSystem(lambda x: x, lambda x: jnp.zeros((2, 2)), C=[[1.0, 0.0]],
+                                   n_inputs=1)

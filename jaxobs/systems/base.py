@@ -99,6 +99,9 @@ class ControlAffineSystem(eqx.Module):
             def input_matrix(x):
                 return jnp.zeros((n, 0), dtype=x.dtype)
 
+        check_callable_shape("drift", drift, n, (n,))
+        if n_inputs is not None:
+            check_callable_shape("input_matrix", input_matrix, n, (n, n_inputs))
         self.drift = drift
         self.input_matrix = input_matrix
         self.C, self.E, self.D = C, E, D
@@ -335,3 +338,19 @@ class QuasiLPVEmbedding(eqx.Module):
         if self.system.n_inputs:
             out = out + self.B(rho) @ u
         return out
+
+
+def check_callable_shape(name: str, fn: Callable, n: int, expected: tuple[int, ...]) -> None:
+    """Raise ``JaxobsError`` unless ``fn`` maps an (n,) state to an array of ``expected`` shape
+    (checked abstractly with ``jax.eval_shape``: nothing is computed)."""
+    import jax
+
+    try:
+        out = jax.eval_shape(fn, jax.ShapeDtypeStruct((n,), jnp.float64))
+    except Exception as exc:  # a user's function: say which one failed and how
+        msg = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        raise JaxobsError(f"{name}: calling it on a ({n},) state failed: {msg}") from None
+    shape = tuple(getattr(out, "shape", ()))
+    if shape != expected:
+        raise JaxobsError(f"{name}: expected it to return shape {expected} for a ({n},) state, "
+                          f"got {shape}")
