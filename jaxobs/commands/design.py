@@ -129,9 +129,9 @@ def run(args) -> int:
                          n_random=args.n_random)
         print(text, end="")
         if out is not None:
-            tmp = out.with_name(f".{out.name}.tmp")
-            tmp.write_text(text)
-            tmp.replace(out)
+            from jaxobs._files import write_text_atomic
+
+            write_text_atomic(out, text)
         return 0
 
     if sweep is not None:
