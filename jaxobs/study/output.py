@@ -2,10 +2,12 @@
 
 Every file of a run is written into a private staging folder inside ``--out``
 (``.jaxobs-staging-*``); only when the run is complete are the files renamed into ``--out``, the
-files an earlier run of a study left there that this run did not write are removed (listed in the
-manifest under ``removed``), and ``manifest.json`` (every file with its size and SHA-256, and the
-configuration) is written last. So an interrupted or killed run leaves the earlier result as it
-was: a set of files is complete exactly when ``manifest.json`` lists them.
+files the previous run's manifest lists that this run did not write are removed (listed in the
+new manifest under ``removed``; files named like a study's but in no manifest, e.g. from a run
+before manifests, are left and listed under ``not_ours``), and ``manifest.json`` (every file with
+its size and SHA-256, and the configuration) is written last. So an interrupted or killed run
+leaves the earlier result as it was: a set of files is complete exactly when ``manifest.json``
+lists them.
 """
 
 from __future__ import annotations
@@ -79,27 +81,30 @@ class ResultSet:
         path.write_text(text, encoding="utf-8")
         return path
 
-    def earlier_files(self) -> set[str]:
-        """Files of an earlier run in ``out``: its manifest's list, or the study's file names."""
+    def earlier_files(self) -> tuple[set[str], set[str]]:
+        """Files of earlier runs in ``out``: (those its manifest lists, others named like a
+        study's files but listed by no manifest)."""
         old = read_manifest(self.out)
-        names = set(old.get("files", {})) if isinstance(old, dict) else set()
-        for p in self.out.iterdir():
-            if p.is_file() and any(fnmatch.fnmatch(p.name, pat) for pat in STUDY_FILES):
-                names.add(p.name)
-        return {n for n in names if (self.out / n).is_file()}
+        listed = set(old.get("files", {})) if isinstance(old, dict) else set()
+        named = {p.name for p in self.out.iterdir()
+                 if p.is_file() and any(fnmatch.fnmatch(p.name, pat) for pat in STUDY_FILES)}
+        return {n for n in listed if (self.out / n).is_file()}, named - listed
 
     def commit(self, config: dict[str, Any]) -> dict:
-        """Move the staged files into ``out``, remove stale ones, write the manifest last."""
+        """Move the staged files into ``out``, remove the stale files of the run before (those
+        its manifest lists), list other study-like files, write the manifest last."""
         new = sorted(p.name for p in self.stage.iterdir() if p.is_file())
         files = {name: file_entry(self.stage / name) for name in new}
-        stale = sorted(self.earlier_files() - set(new))
+        listed, named = self.earlier_files()
+        stale = sorted(listed - set(new))
         (self.out / MANIFEST).unlink(missing_ok=True)  # the old set is no longer complete
         for name in new:
             os.replace(self.stage / name, self.out / name)
         for name in stale:
             (self.out / name).unlink(missing_ok=True)
         manifest = {"complete": True, "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                    "files": files, "removed": stale, "config": config}
+                    "files": files, "removed": stale, "not_ours": sorted(named - set(new)),
+                    "config": config}
         write_text_atomic(self.out / MANIFEST, json.dumps(manifest, indent=1) + "\n")
         self.abandon()
         return manifest

@@ -111,8 +111,11 @@ def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
         files.abandon()
         raise
     if manifest["removed"]:
-        progress(f"removed {len(manifest['removed'])} file(s) of an earlier run: "
+        progress(f"removed {len(manifest['removed'])} file(s) of the run before: "
                  + ", ".join(manifest["removed"]))
+    if manifest["not_ours"]:
+        progress(f"left {len(manifest['not_ours'])} file(s) of no run's manifest (listed in "
+                 "manifest.json under not_ours): " + ", ".join(manifest["not_ours"]))
     return results
 
 
