@@ -14,7 +14,7 @@ def add_scenario_arguments(p: argparse.ArgumentParser, *, noise_choices=("paper"
     p.add_argument("--seeds", type=int, default=1, help="number of noise seeds (0..N-1)")
     p.add_argument("--dt", type=float, default=0.001, help="sample time [s]")
     p.add_argument("--t-final", type=float, default=15.0, help="final time [s]")
-    p.add_argument("--noise", default="paper", choices=noise_choices,
+    p.add_argument("--noise", default="paper", metavar="{" + ",".join(noise_choices) + "}",
                    help="noise convention (README: Noise conventions)")
     p.add_argument("--noise-maps", default="separate", choices=("separate", "shared"),
                    help="separate process/measurement noise (EKF section) or one shared scalar "

@@ -7,8 +7,9 @@ results.json (every number, the configuration, versions, seeds, stage timings), 
 the figures (states_<row>, nlpv_error, nlpv_shared_error, error_distribution, tradeoff; PNG and
 PDF) and manifest.json, written last (each file's size and SHA-256). The files appear only when
 the run is complete; files the previous run's manifest lists that this run does not write are
-removed (listed in the new manifest; study-like files of no manifest are left and listed). Ctrl-C stops at the next stage or chunk of seeds (exit 130)
-and leaves --out as it was. Exit 3 when a stage failed (recorded in the tables).
+removed (listed in the new manifest; study-like files of no manifest are left and listed).
+Ctrl-C stops at the next stage or chunk of seeds (exit 130) and leaves --out as it was.
+Exit 3 when a stage failed (recorded in the tables).
 """
 
 from __future__ import annotations
