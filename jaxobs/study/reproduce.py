@@ -65,6 +65,7 @@ class StageLog:
         of = f"/{self.total}" if self.total else ""
         self.progress(f"[{len(self.timings) + 1}{of}] {name} ...")
         signal_hook(name)
+        check_interrupt()  # one that came before the stage began: the stage does not run
         t0 = self._t0 = time.perf_counter()
         try:
             value = fn()
