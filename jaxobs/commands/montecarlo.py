@@ -1,7 +1,7 @@
 """Run an estimator over many noise seeds of the paper scenario and save the error statistics.
 
-    jaxobs montecarlo --estimator {nlpv,ekf,ekf-cd} --seeds N [--dt DT] [--t-final T]
-                      [--noise {paper,sde}] [--design design.json] --out mc.json
+    jaxobs montecarlo --estimator {nlpv,ekf,ekf-cd,ukf,iekf,mhe} --seeds N [--dt DT]
+                      [--t-final T] [--noise {paper,sde}] [--design design.json] --out mc.json
 
 The JSON holds estimator, seeds, dt, t_final, noise, noise_maps, windows ({"0-15": {mean, std,
 median}, ...}: per-state L2 errors over seeds), diverged (count), wall_seconds, ns_per_seed_step,
@@ -18,7 +18,12 @@ from __future__ import annotations
 
 import sys
 
-from jaxobs.commands._common import add_scenario_arguments, check_writable, scenario_from_args
+from jaxobs.commands._common import (
+    add_scenario_arguments,
+    check_mhe_flags,
+    check_writable,
+    scenario_from_args,
+)
 
 
 def add_arguments(p):
@@ -39,7 +44,9 @@ def add_arguments(p):
                    help="nlpv: run a design that fails the certificate check on this run's "
                         "truth or was solved for other noise maps (a warning, recorded in the "
                         "JSON)")
-    p.add_argument("--solver", default=None,
+    from jaxobs.estimators.ekf import SOLVERS
+
+    p.add_argument("--solver", default=None, choices=tuple(SOLVERS),
                    help="diffrax solver of nlpv / ekf-cd between samples (default tsit5)")
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
                    help=f"seeds simulated and estimated at a time (default {DEFAULT_CHUNK}; "
@@ -88,12 +95,16 @@ def run(args) -> int:
         if args.noise_maps is None:  # the same noise model for every estimator (issue 15)
             args.noise_maps = "separate"
         scenario = scenario_from_args(args, noise_choices=("paper", "sde"))
+    if args.variance == 0 and args.estimator != "nlpv":
+        raise JaxobsError(f"--variance: expected a positive number for {args.estimator} (its "
+                          "noise statistics come from it), got 0")
     interactive = sys.stdout.isatty()
     if args.estimator != "nlpv" and (args.design is not None or args.allow_unverified_design):
         raise JaxobsError(f"--design, --allow-unverified-design: only the nlpv estimator uses a "
                           f"design, not {args.estimator}")
     options = {} if args.solver is None else {"solver": args.solver}
     if args.estimator == "mhe":
+        check_mhe_flags(args.dt, args.mhe_dt, args.horizon)
         if args.solver is not None:
             raise JaxobsError("--solver: applies to nlpv and ekf-cd, not mhe")
         check_positive("--mhe-dt", args.mhe_dt)

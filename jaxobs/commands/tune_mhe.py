@@ -7,7 +7,12 @@ Starts from the paper's weights (l0 = I, arrival 100 I, process 200 I, measureme
 on the log-weights (arrival, process, measurement) over the training seeds 0..N-1 of the paper's
 scenario, and evaluates both weight sets on the held-out seeds N..N+M-1. Writes the JSON and a
 plot of the loss history (<out stem>_loss.png / .pdf) next to it; progress per step on stderr
-when it is a terminal.
+when it is a terminal (not with --quiet).
+
+The JSON holds baseline_weights and tuned_weights (and tuned_log_weights), train_loss (the
+history), test_loss (baseline, tuned, reduction, seeds_improved), test_l2, test_loss_per_seed,
+test_diverged, test_convergence, train_convergence, seconds, settings, stopped (why it stopped)
+and figures (the loss plot's file names).
 """
 
 from __future__ import annotations
@@ -45,34 +50,27 @@ def _settings(args) -> dict:
             raise JaxobsError(f"{flag}: expected at least 1, got {out[key]}")
     if not args.lr > 0:
         raise JaxobsError(f"--lr: expected a positive learning rate, got {args.lr:g}")
-    if not args.mhe_dt > 0:
-        raise JaxobsError(f"--mhe-dt: expected a positive sample time, got {args.mhe_dt:g}")
-    if args.horizon < 1:
-        raise JaxobsError(f"--horizon: expected at least 1, got {args.horizon}")
     return out
 
 
 def run(args) -> int:
     from pathlib import Path
 
-    from jaxobs.commands._common import check_writable
+    from jaxobs.commands._common import check_mhe_flags, check_writable
     from jaxobs.design.io import write_json_atomic
-    from jaxobs.estimators.mhe import MHEConfig, samples_per_mhe_step
+    from jaxobs.estimators.mhe import MHEConfig
     from jaxobs.simulate import paper_scenario
     from jaxobs.study.figures import save
     from jaxobs.study.tuning import loss_figure, tune_mhe
 
     settings = _settings(args)
-    out = check_writable(args.out)
     scenario = paper_scenario()
-    try:
-        samples_per_mhe_step(scenario.dt, args.mhe_dt)
-    except JaxobsError as exc:
-        raise JaxobsError(str(exc).replace("mhe_dt", "--mhe-dt")) from None
+    check_mhe_flags(scenario.dt, args.mhe_dt, args.horizon)
+    out = check_writable(args.out)
     config = MHEConfig(mhe_dt=args.mhe_dt, horizon=args.horizon)
 
     progress = None
-    if sys.stderr.isatty():
+    if sys.stderr.isatty() and not args.quiet:
         def progress(r):
             print(f"\rstep {r.step}/{r.steps}  training loss {r.loss:.5f}  {r.seconds:.0f} s",
                   end="", file=sys.stderr, flush=True)
