@@ -134,9 +134,12 @@ def distribution_figure(per_seed: dict[str, np.ndarray], window: str, error_labe
 def tradeoff_figure(points: list[dict]):
     """mu against the largest gain entry; points: dicts with gain_bound, mu, max_gain, feasible.
 
-    Infeasible gain bounds are drawn as crosses at K on the top edge (mu has no value there)."""
+    An infeasible (or unsolved) gain bound K is marked by a dotted line at K with its status
+    (infeasible only with a checked certificate), not dropped; the points are joined by a line
+    only when there are 3 or more (fewer show no curve).
+    """
     pts = [p for p in points if p.get("feasible") and np.isfinite(p.get("mu", np.nan))]
-    bad = [p for p in points if not p.get("feasible") and p.get("gain_bound") is not None]
+    bad = [p for p in points if p not in pts and p.get("gain_bound") is not None]
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(figsize=(4.8, 3.4), layout="constrained")
         if pts:
@@ -148,23 +151,16 @@ def tradeoff_figure(points: list[dict]):
                 kb = "none" if p["gain_bound"] is None else f"{p['gain_bound']:g}"
                 ax.annotate(f"K={kb}", (p["max_gain"], p["mu"]), fontsize=7,
                             textcoords="offset points", xytext=(4, 4))
-        if bad:
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            top = ax.get_xaxis_transform()  # x in data, y in axes coordinates
-            for i, p in enumerate(bad):
-                proven = p.get("status") == "infeasible"
-                ax.plot([p["gain_bound"]], [0.95], marker="x", color="tab:red",
-                        linestyle="none", transform=top, clip_on=False,
-                        label=("infeasible (certificate)" if proven else "no solution")
-                        if i == 0 else None)
-                ax.annotate(f"K={p['gain_bound']:g}", (p["gain_bound"], 0.95), xycoords=top,
-                            fontsize=7, textcoords="offset points", xytext=(4, -10),
-                            color="tab:red")
-            lo, hi = ax.get_xlim()
-            ax.set_xlim(min(lo, 0.7 * min(p["gain_bound"] for p in bad)), hi)
+        for j, p in enumerate(bad):
+            ax.axvline(p["gain_bound"], color="tab:red", linestyle=":",
+                       label="infeasible K" if j == 0 else None)
+            ax.annotate(f"K={p['gain_bound']:g}: {p.get('status', 'infeasible')}"[:40],
+                        (p["gain_bound"], 0.95), xycoords=("data", "axes fraction"),
+                        rotation=90, fontsize=7, color="tab:red", ha="right", va="top")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
         if pts or bad:
-            ax.legend(fontsize=7, loc="best")
+            ax.legend(loc="best")
         ax.set_xlabel("largest gain entry max |L_j| [-]")
         ax.set_ylabel(r"H$_\infty$ level $\mu$ [-]")
         ax.set_title(r"Gain-bounded Theorem 1: $\mu$ vs gain size")
