@@ -16,9 +16,8 @@ entries, so only the upper triangle is ever computed.
 Conversions: ``from_array`` / ``to_array`` for ``(r, c, S)`` arrays, ``vec`` / ``vec_to_array``
 for ``(n, S)``, ``sym_unpack`` / ``sym_pack`` for packed symmetric matrices, ``const`` for numpy
 matrices. Jacobians come from ``jax.jacfwd`` vmapped with batch-last axes
-(``value_and_jacobian``, optionally only some rows); ``jacobian_structure`` reads the zero and
-constant entries of a Jacobian at random probes (``jacobian_pattern``: zeros only) so the products
-skip them (``from_array(J, structure)`` / ``jacobian_entries``). ``rk_step`` runs a diffrax
+(``value_and_jacobian``), the fallback for a model that ``_entrywise`` does not cover (which
+folds a Jacobian's zero and constant entries while tracing). ``rk_step`` runs a diffrax
 explicit Runge-Kutta tableau (``tableau_of``) on any pytree of such entries.
 
 **Fusion on XLA:CPU** (what the compiled HLO of an EKF step showed, ``jit(f).lower(x).compile()
@@ -140,30 +139,14 @@ def zeros(r: int, c: int) -> Mat:
     return const(np.zeros((r, c)))
 
 
-def _pick(x, entry):
-    if entry is None or entry is True:
-        return x
-    if entry is False:
-        return 0.0
-    return float(entry)  # a known constant (``jacobian_structure``)
+def from_array(x) -> Mat:
+    """(r, c, S) array -> matrix of (S,) entries."""
+    return tuple(tuple(x[i, j] for j in range(x.shape[1])) for i in range(x.shape[0]))
 
 
-def from_array(x, pattern=None) -> Mat:
-    """(r, c, S) array -> matrix of (S,) entries.
-
-    ``pattern`` (r, c): True keeps the entry, False makes it a structural zero, a number makes it
-    that trace-time constant (``jacobian_pattern`` / ``jacobian_structure``).
-    """
-    r, c = x.shape[:2]
-    return tuple(
-        tuple(_pick(x[i, j], None if pattern is None else pattern[i][j]) for j in range(c))
-        for i in range(r)
-    )
-
-
-def vec(x, pattern=None) -> Vec:
-    """(n, S) array -> vector of (S,) entries (``pattern`` (n,) bool marks the nonzeros)."""
-    return tuple(x[i] if pattern is None or pattern[i] else 0.0 for i in range(x.shape[0]))
+def vec(x) -> Vec:
+    """(n, S) array -> vector of (S,) entries."""
+    return tuple(x[i] for i in range(x.shape[0]))
 
 
 def _materialize(a, n_seeds: int, dtype):
@@ -521,84 +504,14 @@ def _combine(y, dt, weights, ks):
 # Jacobians by autodiff, batch last
 
 
-def value_and_jacobian(fun: Callable, x, *args, rows: Sequence[int] | None = None):
+def value_and_jacobian(fun: Callable, x, *args):
     """f(x) (m, S) and its Jacobian df/dx (m, n, S) for x (n, S), by ``vmap(jacfwd)``.
 
     ``args`` are shared by every seed (not batched). One evaluation of ``fun`` serves both.
-    ``rows``: only these rows of the Jacobian (J is then (len(rows), n, S)), e.g. the rows that
-    ``jacobian_structure`` marks as varying; the others are not differentiated at all.
     """
-    sel = None if rows is None else tuple(int(r) for r in rows)
-    in_axes = (1,) + (None,) * len(args)
-    if sel == ():  # a constant Jacobian: nothing to differentiate
-        fx = jax.vmap(fun, in_axes=in_axes, out_axes=1)(x, *args)
-        return fx, jnp.zeros((0, x.shape[0], x.shape[1]), x.dtype)
-
-    def f_aux(z, *a):
-        out = fun(z, *a)
-        # static slices (not a gather), so the rows left out are never computed
-        return (out if sel is None else jnp.stack([out[r] for r in sel])), out
-
-    jac = jax.jacfwd(f_aux, has_aux=True)
-    J, fx = jax.vmap(jac, in_axes=in_axes, out_axes=(2, 1))(x, *args)
+    jac = jax.jacfwd(lambda z, *a: (fun(z, *a),) * 2, has_aux=True)
+    J, fx = jax.vmap(jac, in_axes=(1,) + (None,) * len(args), out_axes=(2, 1))(x, *args)
     return fx, J
-
-
-def varying_rows(structure) -> tuple[int, ...]:
-    """Rows of a ``jacobian_structure`` with at least one varying entry."""
-    return tuple(i for i, row in enumerate(structure) if any(e is True for e in row))
-
-
-def jacobian_entries(J, structure, rows: Sequence[int] | None = None) -> Mat:
-    """The full Jacobian as a matrix of entries from the computed ``rows`` of it (J (len(rows),
-    n, S), from ``value_and_jacobian(..., rows=rows)``) and the constants of ``structure``."""
-    rows = varying_rows(structure) if rows is None else tuple(rows)
-    pos = {r: k for k, r in enumerate(rows)}
-    return tuple(
-        tuple(J[pos[i], j] if e is True else _pick(None, e) for j, e in enumerate(row))
-        for i, row in enumerate(structure)
-    )
-
-
-def _probe_jacobians(fun: Callable, n: int, args, probes: int, seed: int, scale: float):
-    rng = np.random.default_rng(seed)
-    z = jnp.asarray(scale * rng.standard_normal((probes, n)))
-    return np.asarray(jax.vmap(lambda s: jax.jacfwd(fun)(s, *args))(z))
-
-
-def jacobian_structure(fun: Callable, n: int, *args, probes: int = 8, seed: int = 0,
-                       scale: float = 2.0) -> tuple[tuple, ...]:
-    """Like ``jacobian_pattern``, with constant entries too: each entry is False (zero),
-    a float (the same value at every probe, e.g. the 1 and dt of an Euler step's kinematic rows)
-    or True (varies). The same caveat as ``jacobian_pattern`` applies.
-    """
-    J = _probe_jacobians(fun, n, args, probes, seed, scale)
-    out = []
-    for i in range(J.shape[1]):
-        row = []
-        for j in range(J.shape[2]):
-            v = J[:, i, j]
-            if np.all(v == 0):
-                row.append(False)
-            elif np.all(v == v[0]):
-                row.append(float(v[0]))
-            else:
-                row.append(True)
-        out.append(tuple(row))
-    return tuple(out)
-
-
-def jacobian_pattern(fun: Callable, n: int, *args, probes: int = 8, seed: int = 0,
-                     scale: float = 2.0) -> tuple[tuple[bool, ...], ...]:
-    """Structural nonzeros of df/dx, read off ``jacfwd`` at random states (m, n) bool.
-
-    An entry that is exactly zero at every probe is taken as a structural zero. That holds for
-    the analytic models here; a model with piecewise definitions (dead zones, saturations) can
-    have entries that vanish on a region: pass ``pattern=None`` to the fast path for such models.
-    """
-    J = _probe_jacobians(fun, n, args, probes, seed, scale)
-    nz = np.any(J != 0, axis=0)
-    return tuple(tuple(bool(v) for v in row) for row in nz)
 
 
 def _is_concrete(x) -> bool:

@@ -32,7 +32,9 @@ from jaxobs.estimators.base import (
 
 class SeedsLastEstimator(eqx.Module):
     """``init(x0_hat (n,), n_seeds) -> state`` and ``step(state, Observation) -> (state, out)``
-    on seeds-last arrays (module docstring); sizes as in ``base.Estimator``."""
+    on seeds-last arrays (module docstring); sizes as in ``base.Estimator``. ``notes``: one
+    line per part of the step that runs under ``vmap`` over the seeds instead of entry by
+    entry (a model the fast path does not cover), for a run's diagnostics."""
 
     init: Callable = eqx.field(static=True)
     step: Callable = eqx.field(static=True)
@@ -40,6 +42,7 @@ class SeedsLastEstimator(eqx.Module):
     n_outputs: int = eqx.field(static=True)
     n_inputs: int = eqx.field(static=True)
     name: str = eqx.field(static=True, default="estimator")
+    notes: tuple[str, ...] = eqx.field(static=True, default=())
 
 
 def staged_step(raw_step: Callable, cache: dict, *args):

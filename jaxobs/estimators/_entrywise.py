@@ -273,6 +273,16 @@ _STRUCTURAL: dict[str, Callable] = {
 }
 
 
+def uncovered(fun: Callable, *example_args) -> str | None:
+    """Why ``entrywise`` does not cover ``fun`` at ``example_args`` (one line), or None if it
+    does. Traces ``fun`` (no compilation, no evaluation): callable at build time."""
+    try:
+        entrywise(fun, *example_args)
+    except NotEntrywise as exc:
+        return str(exc)
+    return None
+
+
 def seeds_last(fun: Callable, *example_args) -> Callable | None:
     """``fun`` on (*shape, S) arrays entry by entry, or None where ``entrywise`` does not apply.
 
@@ -309,9 +319,8 @@ def value_and_jacobian_fn(fun: Callable, n: int, *example_args) -> Callable | No
     entries (d(x + dt v)/dv = dt) are folded while tracing: nothing to probe, nothing computed
     for them.
     """
-    examples = [jnp.zeros(n)] + [jnp.zeros(jnp.shape(a)) for a in example_args]
     try:
-        ew = entrywise(lambda z, *a: (fun(z, *a), jax.jacfwd(fun)(z, *a)), *examples)
+        ew = entrywise(*_with_jacobian(fun, n, example_args))
     except NotEntrywise:
         return None
 
@@ -321,3 +330,14 @@ def value_and_jacobian_fn(fun: Callable, n: int, *example_args) -> Callable | No
         return tuple(fx), tuple(tuple(row) for row in J)
 
     return run
+
+
+def _with_jacobian(fun: Callable, n: int, example_args) -> tuple:
+    examples = [jnp.zeros(n)] + [jnp.zeros(jnp.shape(a)) for a in example_args]
+    return (lambda z, *a: (fun(z, *a), jax.jacfwd(fun)(z, *a))), *examples
+
+
+def jacobian_uncovered(fun: Callable, n: int, *example_args) -> str | None:
+    """``uncovered`` for ``value_and_jacobian_fn(fun, n, *example_args)``: None where it
+    applies, else why not (one line)."""
+    return uncovered(*_with_jacobian(fun, n, example_args))

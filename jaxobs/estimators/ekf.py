@@ -260,53 +260,56 @@ class EKFBatchState(NamedTuple):
     P: tuple
 
 
-def _structure(system, f, dt: float, kind: str, with_u: bool):
-    """The Jacobian structure (``_batch.jacobian_structure``) of f (kind "f") or of the Euler
-    transition x + dt f (kind "transition"), with or without the input term."""
-    u = (jnp.asarray(np.random.default_rng(1).standard_normal(system.n_inputs)) if with_u
-         else None)
-
-    def fun(x):
-        return f(x, u) if kind == "f" else x + dt * f(x, u)
-
-    return B.jacobian_structure(fun, system.n_states)
-
-
-def model_jacobian(fun, n: int, args: tuple, structure: Callable) -> Callable:
+def model_jacobian(fun, n: int, args: tuple) -> Callable:
     """x (n entries) -> (fun(x) (m entries), its Jacobian (m x n entries)) for fun (n,) -> (m,)
     per seed, ``args`` shared by every seed; traced once here.
 
     Entry by entry where ``_entrywise`` covers fun (its zeros and constants folded while
-    tracing); otherwise ``vmap(jacfwd)`` of the rows that ``structure()`` (called only then: a
-    ``_batch.jacobian_structure``) marks as varying.
+    tracing); otherwise ``vmap(jacfwd)`` of fun over the seeds, every entry computed (no
+    structure is guessed from samples: a branch of a ``cond`` may change it).
+    ``jacobian_note`` says which of the two a model gets.
     """
     ew = EW.value_and_jacobian_fn(fun, n, *args)
     if ew is not None:
         return lambda x: ew(x, *args)
-    st = structure()
-    rows = B.varying_rows(st)
 
     def dense(x):
-        fx, J = B.value_and_jacobian(fun, B.vec_to_array(x), *args, rows=rows)
-        return B.vec(fx), B.jacobian_entries(J, st, rows)
+        fx, J = B.value_and_jacobian(fun, B.vec_to_array(x), *args)
+        return B.vec(fx), B.from_array(J)
 
     return dense
+
+
+def jacobian_note(label: str, fun, n: int, *example_args) -> tuple[str, ...]:
+    """() where ``model_jacobian(fun, n, args)`` runs entry by entry, else a one-line note of
+    the fallback (for a run's diagnostics). Traces fun only: call it when building a filter."""
+    why = EW.jacobian_uncovered(fun, n, *example_args)
+    return () if why is None else (f"{label}: vmap(jacfwd) over the seeds ({why})",)
+
+
+def model_args(system, config: EKFConfig) -> tuple:
+    """Example input arguments of the model (u (s,), or none without the input term)."""
+    return (jnp.zeros(system.n_inputs),) if config.use_input and system.n_inputs else ()
+
+
+def euler_transition(f, dt: float) -> Callable:
+    """The Euler transition z + dt f(z, u) as ``tr(z, *u)`` (u given, or none: no input term)."""
+
+    def tr(z, *uu):
+        return z + dt * f(z, uu[0] if uu else None)
+
+    return tr
 
 
 def euler_predict(system, config: EKFConfig, f) -> Callable:
     """The EKF's (and the IEKF's) time update on seeds-last entries: x+ = x + dt f(x, u),
     P+ = A P A^T + Q dt with A the Jacobian of the transition."""
     Qm = B.const(np.asarray(config.Q) * config.dt)
+    tr = euler_transition(f, config.dt)
 
     def predict(xv, P, u):
         with_u = bool(config.use_input and system.n_inputs and u is not None)
-
-        def tr(z, *uu):
-            return z + config.dt * f(z, uu[0] if uu else None)
-
-        jac = model_jacobian(tr, len(xv), (u,) if with_u else (),
-                             lambda: _structure(system, f, config.dt, "transition", with_u))
-        fx, A = jac(xv)
+        fx, A = model_jacobian(tr, len(xv), (u,) if with_u else ())(xv)
         return fx, B.madd(B.sandwich(B.barrier(A), P), Qm)
 
     return predict
@@ -329,7 +332,8 @@ def _batch_update(xv, P, Y, Cm, Rm):
 _staged_step = staged_step  # the name the UKF and IEKF modules import
 
 
-def _seeds_last(system, config: EKFConfig, predict, name: str) -> SeedsLastEstimator:
+def _seeds_last(system, config: EKFConfig, predict, name: str,
+                notes: tuple[str, ...] = ()) -> SeedsLastEstimator:
     Cm, Rm = B.const(np.asarray(system.C)), B.const(config.R)
     P0 = np.asarray(config.P0)
 
@@ -351,13 +355,15 @@ def _seeds_last(system, config: EKFConfig, predict, name: str) -> SeedsLastEstim
         return EKFBatchState(xn, Pn), StepOutput(xf, _diagnostics(r, nis))
 
     return SeedsLastEstimator(init, step, system.n_states, system.n_outputs, system.n_inputs,
-                              name)
+                              name, notes)
 
 
 def ekf_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
     """``ekf`` in the seeds-last layout (run with ``_batch_run.run_seeds_last``)."""
-    predict = euler_predict(system, config, _model(system, config.use_input))
-    return _seeds_last(system, config, predict, "ekf")
+    f = _model(system, config.use_input)
+    notes = jacobian_note("transition", euler_transition(f, config.dt), system.n_states,
+                          *model_args(system, config))
+    return _seeds_last(system, config, euler_predict(system, config, f), "ekf", notes)
 
 
 def ekf_cd_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
@@ -367,15 +373,14 @@ def ekf_cd_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
     tab = B.tableau_of(SOLVERS[config.solver]())
     h = config.dt / config.substeps
 
+    def fz(z, *uu):
+        return f(z, uu[0] if uu else None)
+
     def predict(xv, P, u):
         with_u = bool(config.use_input and system.n_inputs and u is not None)
         args = (u,) if with_u else ()
-
-        def fz(z, *uu):
-            return f(z, uu[0] if uu else None)
-
         n = len(xv)
-        jac = model_jacobian(fz, n, args, lambda: _structure(system, f, config.dt, "f", with_u))
+        jac = model_jacobian(fz, n, args)
 
         def moments(state):
             x, Pu = state  # Pu: the upper triangle of P, in _batch.sym_index order
@@ -391,4 +396,5 @@ def ekf_cd_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
             state = B.rk_step(moments, state, h, tab)
         return state[0], B.sym_from_upper(state[1])
 
-    return _seeds_last(system, config, predict, "ekf-cd")
+    notes = jacobian_note("vector field", fz, system.n_states, *model_args(system, config))
+    return _seeds_last(system, config, predict, "ekf-cd", notes)

@@ -39,6 +39,9 @@ from jaxobs.estimators.ekf import (
     _sym,
     _update,
     euler_predict,
+    euler_transition,
+    jacobian_note,
+    model_args,
     model_jacobian,
 )
 from jaxobs.estimators.ekf import _diagnostics as _ekf_diagnostics
@@ -110,9 +113,13 @@ def iekf_seeds_last(system, config: EKFConfig, iterations: int = 2, *,
     h = check_measurement(system, measurement)
     n = system.n_states
     Cm, Rm = B.const(np.asarray(system.C)), B.const(config.R)
-    h_jac = (None if h is None
-             else model_jacobian(h, n, (), lambda: B.jacobian_structure(h, n)))
-    predict = euler_predict(system, config, _model(system, config.use_input))
+    h_jac = None if h is None else model_jacobian(h, n, ())
+    f = _model(system, config.use_input)
+    predict = euler_predict(system, config, f)
+    notes = jacobian_note("transition", euler_transition(f, config.dt), n,
+                          *model_args(system, config))
+    if h is not None:
+        notes += jacobian_note("measurement", h, n)
 
     def linearise(x_i: B.Vec, Y: B.Vec):
         """(H_i, y_i): the measurement matrix and the linearised measurement at x_i."""
@@ -133,4 +140,4 @@ def iekf_seeds_last(system, config: EKFConfig, iterations: int = 2, *,
             x_i = x_next
         return x_i, P_i, r, nis, gn
 
-    return seeds_last_filter(system, config, update, predict, "iekf", _diagnostics)
+    return seeds_last_filter(system, config, update, predict, "iekf", _diagnostics, notes)

@@ -277,6 +277,11 @@ def nlpv_observer_seeds_last(embedding, design: Design, config: NLPVConfig, *,
         xn = _model_part(vf, xp, src, u if with_u else None, tab, h, config.substeps)
         return xn, None, xpa, B.vec_to_array(r), theta
 
+    with_u = use_input and sys.n_inputs > 0
+    src_ex = jnp.zeros(p if config.scheduling == "propagated" else len(embedding.theta_names))
+    why = EW.uncovered(vf if with_u else (lambda xs, ss: vf(xs, ss, None)), jnp.zeros(n), src_ex,
+                       *([jnp.zeros(sys.n_inputs)] if with_u else []))
+    notes = () if why is None else (f"model part: vmap over the seeds ({why})",)
     cache: dict = {}
 
     def init(x0, n_seeds):
@@ -286,4 +291,4 @@ def nlpv_observer_seeds_last(embedding, design: Design, config: NLPVConfig, *,
         xn, _, xp, r, theta = staged_step(raw_step, cache, x, None, obs.y, obs.u)
         return xn, StepOutput(xp, {"innovation": r, "theta": theta})
 
-    return SeedsLastEstimator(init, step, n, p, sys.n_inputs, "nlpv")
+    return SeedsLastEstimator(init, step, n, p, sys.n_inputs, "nlpv", notes)

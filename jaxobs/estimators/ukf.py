@@ -43,6 +43,8 @@ from jaxobs.estimators.ekf import (
     _model,
     _staged_step,
     _sym,
+    euler_transition,
+    model_args,
 )
 
 
@@ -284,8 +286,11 @@ def ukf_seeds_last(system, config: EKFConfig, params: UKFParams = UKFParams(), *
     Cm, Rm = B.const(np.asarray(system.C)), B.const(config.R)
     Qm = B.const(np.asarray(config.Q) * config.dt)
 
-    def F(z, *uu):
-        return z + config.dt * f(z, uu[0] if uu else None)
+    F = euler_transition(f, config.dt)
+    n = system.n_states
+    notes = through_note("transition", F, n, *model_args(system, config))
+    if h is not None:
+        notes += through_note("measurement", h, n)
 
     def update(xv, P, Y):
         if h is None:  # linear output: the unscented transform of C x is exact
@@ -305,11 +310,19 @@ def ukf_seeds_last(system, config: EKFConfig, params: UKFParams = UKFParams(), *
         xn, Pn, _ = _moments(_through(F, pts, *args), w)
         return xn, B.madd(Pn, Qm)
 
-    return seeds_last_filter(system, config, update, predict, "ukf")
+    return seeds_last_filter(system, config, update, predict, "ukf", notes=notes)
+
+
+def through_note(label: str, fun: Callable, n: int, *example_args) -> tuple[str, ...]:
+    """() where ``_through`` evaluates fun at the sigma points entry by entry, else a one-line
+    note of its fallback (``vmap`` over the seeds)."""
+    why = EW.uncovered(fun, jnp.zeros(n), *example_args)
+    return () if why is None else (f"{label}: vmap over the seeds at each sigma point ({why})",)
 
 
 def seeds_last_filter(system, config: EKFConfig, update: Callable, predict: Callable,
-                      name: str, diagnostics: Callable = _diagnostics) -> SeedsLastEstimator:
+                      name: str, diagnostics: Callable = _diagnostics,
+                      notes: tuple[str, ...] = ()) -> SeedsLastEstimator:
     """A seeds-last filter from its update and predict on ``_batch`` entries (the shell of
     ``ekf._seeds_last``, whose update is fixed to the EKF's).
 
@@ -338,4 +351,4 @@ def seeds_last_filter(system, config: EKFConfig, update: Callable, predict: Call
         return EKFBatchState(xn, Pn), StepOutput(xf, diagnostics(*diag))
 
     return SeedsLastEstimator(init, step, system.n_states, system.n_outputs, system.n_inputs,
-                              name)
+                              name, notes)

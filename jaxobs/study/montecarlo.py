@@ -69,7 +69,8 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int):
     """``run_seeds_last`` of ``est`` compiled once for ``chunk`` seeds -> (run, seconds).
 
     ``run(y)`` takes up to ``chunk`` seeds, pads the batch with copies of its last seed (dropped
-    again) and returns x_hat (S, N+1, n) as numpy.
+    again) and returns x_hat (S, N+1, n) as numpy. ``fallback_extra(est)`` is what to record
+    of the parts that run under ``vmap``.
     """
     from jaxobs.estimators._batch_run import run_seeds_last
 
@@ -98,6 +99,11 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int):
         return np.asarray(jax.block_until_ready(compiled(y, t, u_arg)))[:k]
 
     return run, seconds
+
+
+def fallback_extra(est) -> dict:
+    """{"fallback": [one line per part of the step run under vmap]}, or {} (``est.notes``)."""
+    return {"fallback": list(est.notes)} if getattr(est, "notes", ()) else {}
 
 
 # ------------------------------------------------------------------------------- built-ins
@@ -138,7 +144,7 @@ def _ekf_prepare(form: str):
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist(),
                             **({"solver": cfg.solver, "substeps": cfg.substeps}
                                if form == "ekf-cd" else {})},
-                 "compile_seconds": comp}
+                 "compile_seconds": comp, **fallback_extra(est)}
         return Prepared(lambda y: (t, run(y)), extra)
 
     return prepare
@@ -197,7 +203,7 @@ def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUN
              "design": {"method": design.method, "status": design.status,
                         "gain_bound": design.gain_bound, "max_gain": design.max_gain,
                         "verified": design.verified},
-             "compile_seconds": comp}
+             "compile_seconds": comp, **fallback_extra(est)}
     return Prepared(lambda y: (t, run(y)), extra)
 
 
@@ -377,7 +383,7 @@ def _filter_prepare(form: str):
                                     scenario.system.n_outputs)
         extra = {"filter": {**settings, "Q_per_step": (cfg.Q * cfg.dt).tolist(),
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist()},
-                 "compile_seconds": comp}
+                 "compile_seconds": comp, **fallback_extra(est)}
         return Prepared(lambda y: (t, run(y)), extra)
 
     return prepare

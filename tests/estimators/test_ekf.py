@@ -94,13 +94,6 @@ def test_autodiff_jacobian_matches_finite_differences():
         np.testing.assert_allclose(np.asarray(J[:, :, s]), fd, rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(np.asarray(fx[:, s]), transition(jnp.asarray(X[:, s]), u),
                                    rtol=0, atol=1e-15)
-    # the rows kept by the structure give the same entries
-    structure = B.jacobian_structure(lambda x: transition(x, u), 4)
-    rows = B.varying_rows(structure)
-    assert rows == (2, 3)
-    _, Jr = B.value_and_jacobian(transition, jnp.asarray(X), u, rows=rows)
-    full = B.to_array(B.jacobian_entries(Jr, structure, rows), X.shape[1])
-    np.testing.assert_allclose(np.asarray(full), np.asarray(J), rtol=0, atol=1e-15)
 
 
 def _scan_states(est_step, state0, y, u, t):
