@@ -12,10 +12,19 @@ elementwise primitive is applied to the (S,) arrays one entry at a time.
 
 The primitives covered are the elementwise ones, ``broadcast_in_dim``, ``reshape``, ``squeeze``,
 ``transpose``, ``slice``, ``concatenate``, ``stack``, ``split``, ``dot_general``, ``reduce_sum`` /
-``reduce_max`` / ``reduce_min``, ``iota``, ``copy``, and nested ``jit`` / ``custom_jvp_call`` /
-``custom_vjp_call`` (their primal jaxpr). Anything else (a gather from an index array, a
-while loop, a linear solve) raises ``NotEntrywise`` when ``entrywise`` traces f, so that a caller
-can keep its ``vmap`` path for such a model.
+``reduce_max`` / ``reduce_min``, ``iota``, ``copy``, nested ``jit`` / ``custom_jvp_call`` /
+``custom_vjp_call`` (their primal jaxpr); data movement with constant indices (``gather``,
+``dynamic_slice``, ``pad``, ...: the entries are picked, nothing is emitted); ``cond`` (every
+branch, each output entry selected; a constant index takes its branch only), ``scan`` of at most
+``MAX_UNROLL`` steps (a ``fori_loop``; unrolled), a ``while`` whose predicate is a constant at
+each step (a counter; unrolled); the small linear algebra ``cholesky``, ``triangular_solve`` and
+``custom_linear_solve`` (``jnp.linalg.solve``: its solve entry by entry; the pivoted ``lu`` of a
+matrix that varies by seed is not); ``optimization_barrier`` (a stage boundary,
+``_batch.barrier``). **Any other equation runs under ``vmap`` over the seeds** (``vmapped``: its
+operands stacked seeds last, the result split into entries again), so every per-seed function
+is evaluated, and ``uncovered`` names the primitives that took that path (a run's notes).
+A value the function closes over that is traced (a parameter under ``grad``) is shared by every
+seed.
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ from jaxobs.estimators import _batch as B
 
 
 class NotEntrywise(Exception):
-    """The function uses a primitive that ``entrywise`` does not evaluate entry by entry."""
+    """A rule does not apply to this equation: it runs under ``vmap`` (``vmapped``)."""
 
 
 _ELEMENTWISE = frozenset({
@@ -88,16 +97,17 @@ def entrywise(fun: Callable, *example_args) -> Callable:
     """
     closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*example_args)
     out_tree = jax.tree_util.tree_structure(out_shape)
-    _check(closed.jaxpr)
-    if not all(B._is_concrete(c) for c in closed.consts):
-        raise NotEntrywise("fun closes over a traced value: pass it as an argument")
-    consts = [_const(np.asarray(c)) for c in closed.consts]
+    consts = [_const(np.asarray(c)) if B._is_concrete(c) else c for c in closed.consts]
 
-    def run(*args):
+    def run(*args, notes: set | None = None):
         leaves = jax.tree_util.tree_leaves(args, is_leaf=lambda a: isinstance(a, np.ndarray))
         n_seeds = next((e.shape[0] for a in leaves for e in np.ravel(a) if not B.is_const(e)),
                        None)
-        outs = _eval(closed.jaxpr, consts, leaves, n_seeds)
+        if n_seeds is None and not all(isinstance(c, np.ndarray) for c in consts):
+            n_seeds = 1  # only constants in, a traced value closed over: one seed's worth
+        # a traced value closed over (a parameter): the same for every seed
+        cs = [c if isinstance(c, np.ndarray) else shared_entries(c, n_seeds) for c in consts]
+        outs = _eval(closed.jaxpr, cs, leaves, n_seeds, set() if notes is None else notes)
         return jax.tree_util.tree_unflatten(out_tree, outs)
 
     return run
@@ -114,16 +124,7 @@ def _inner(eqn):
     return (inner.jaxpr, inner.consts) if hasattr(inner, "jaxpr") else (inner, ())
 
 
-def _check(jaxpr) -> None:
-    for eqn in jaxpr.eqns:
-        name = eqn.primitive.name
-        if name in _CALLS:
-            _check(_inner(eqn)[0])
-        elif name not in _ELEMENTWISE and name not in _STRUCTURAL:
-            raise NotEntrywise(f"primitive {name!r} is not evaluated entry by entry")
-
-
-def _eval(jaxpr, consts, args, n_seeds):
+def _eval(jaxpr, consts, args, n_seeds, notes: set):
     from jax.extend import core as jcore
 
     env = {}
@@ -139,17 +140,64 @@ def _eval(jaxpr, consts, args, n_seeds):
     for eqn in jaxpr.eqns:
         vals = [read(v) for v in eqn.invars]
         name = eqn.primitive.name
-        if name in _CALLS:
-            inner, inner_consts = _inner(eqn)
-            ic = [_const(np.asarray(c)) for c in inner_consts]
-            outs = _eval(inner, ic, vals, n_seeds)
-        elif name in _ELEMENTWISE:
-            outs = [_elementwise(eqn, vals, n_seeds)]
-        else:
-            outs = _STRUCTURAL[name](vals, n_seeds=n_seeds, **eqn.params)
-            outs = outs if isinstance(outs, list) else [outs]
+        try:
+            if name in _CALLS:
+                inner, inner_consts = _inner(eqn)
+                ic = [_const(np.asarray(c)) for c in inner_consts]
+                outs = _eval(inner, ic, vals, n_seeds, notes)
+            elif name in _ELEMENTWISE:
+                outs = [_elementwise(eqn, vals, n_seeds)]
+            elif name in _STRUCTURAL:
+                outs = _STRUCTURAL[name](vals, n_seeds=n_seeds, **eqn.params)
+                outs = outs if isinstance(outs, list) else [outs]
+            elif name in _CONTROL:
+                outs = _CONTROL[name](eqn, vals, n_seeds, notes)
+            elif name in _MOVES and _moves_constants(eqn, vals):
+                outs = _move(eqn, vals)
+            else:
+                raise NotEntrywise(name)
+        except NotEntrywise:  # a primitive (or a form of one) without a rule here
+            outs = vmapped(eqn, vals, n_seeds, notes)
         env.update(zip(eqn.outvars, outs, strict=True))
     return [read(v) for v in jaxpr.outvars]
+
+
+def _all_const(a: np.ndarray) -> bool:
+    return all(B.is_const(e) for e in np.ravel(a))
+
+
+def _bind(eqn, vals: list):
+    bind = eqn.primitive.get_bind_params(eqn.params)
+    subfuns, params = ([], bind) if isinstance(bind, dict) else bind
+    outs = eqn.primitive.bind(*subfuns, *vals, **params)
+    return list(outs) if eqn.primitive.multiple_results else [outs]
+
+
+def vmapped(eqn, vals, n_seeds, notes: set) -> list:
+    """One equation not covered entry by entry: its operands stacked seeds last and the
+    primitive applied under ``vmap`` over the seeds (``notes`` records its name); on constants
+    only, folded at trace time."""
+    dtypes = [v.aval.dtype for v in eqn.invars]
+    if n_seeds is None or all(_all_const(v) for v in vals):
+        with jax.ensure_compile_time_eval():
+            outs = _bind(eqn, [jnp.asarray(_const_array(v), d) for v, d in zip(vals, dtypes,
+                                                                                strict=True)])
+        return [_const(np.asarray(o)) for o in outs]
+    notes.add(f"primitive {eqn.primitive.name!r}")
+    args, axes = [], []
+    for v, d in zip(vals, dtypes, strict=True):
+        if _all_const(v):
+            args.append(jnp.asarray(_const_array(v), d))
+            axes.append(None)
+        else:
+            args.append(array_of(np.asarray(v, dtype=object), n_seeds, d))
+            axes.append(-1)
+    outs = jax.vmap(lambda *a: _bind(eqn, list(a)), in_axes=axes, out_axes=-1)(*args)
+    return [entries_of(o) for o in outs]
+
+
+def _const_array(a: np.ndarray) -> np.ndarray:
+    return np.asarray(np.asarray(a, dtype=object).tolist())
 
 
 def _elementwise(eqn, vals, n_seeds):
@@ -175,6 +223,10 @@ def _apply(eqn, xs, n_seeds):
         return B.div(*xs)
     if name == "integer_pow" and eqn.params["y"] == 2:
         return B.mul(xs[0], xs[0])
+    if name == "select_n" and B.is_const(xs[0]):  # a known predicate picks its case
+        return xs[1 + int(xs[0])]
+    if name == "select_n" and all(x is xs[1] for x in xs[2:]):
+        return xs[1]
     if all(B.is_const(x) for x in xs):  # fold at trace time (concrete, also inside a trace)
         with jax.ensure_compile_time_eval():
             return eqn.primitive.bind(*[jnp.asarray(x, v.aval.dtype)
@@ -273,26 +325,216 @@ _STRUCTURAL: dict[str, Callable] = {
 }
 
 
+# --------------------------------------------------------------------------------------------
+# data movement with constant indices: the primitive applied to the operands' entry numbers
+
+
+_MOVES = {"gather": (0,), "dynamic_slice": (0,), "dynamic_update_slice": (0, 1), "pad": (0, 1),
+          "rev": (0,), "sort": ()}
+
+
+def _moves_constants(eqn, vals) -> bool:
+    """True when every operand that is not moved data (indices, offsets) is a constant."""
+    data = _MOVES[eqn.primitive.name]
+    return eqn.primitive.name != "sort" and all(
+        _all_const(v) for k, v in enumerate(vals) if k not in data)
+
+
+def _move(eqn, vals) -> list:
+    """Where each output entry comes from is found by applying the primitive, at trace time, to
+    the numbers of the data operands' entries (the indices are constants); the entries are then
+    picked, so a gather, a pad or a dynamic slice emits no operation."""
+    data = _MOVES[eqn.primitive.name]
+    pool, args, offset = [], [], 0
+    for k, v in enumerate(vals):
+        if k in data:
+            args.append(np.arange(offset, offset + v.size).reshape(v.shape))
+            pool.extend(np.ravel(v))
+            offset += v.size
+        else:
+            args.append(_const_array(v).astype(eqn.invars[k].aval.dtype))
+    params = dict(eqn.params)
+    fill = None
+    if eqn.primitive.name == "gather" and "FILL" in str(params.get("mode", "")).upper():
+        fill = np.nan if params.get("fill_value") is None else params["fill_value"]
+        params["fill_value"] = -1
+    with jax.ensure_compile_time_eval():
+        outs = eqn.primitive.bind(*[jnp.asarray(a) for a in args], **params)
+    outs = list(outs) if eqn.primitive.multiple_results else [outs]
+    result = []
+    for o in outs:
+        o = np.asarray(o)
+        out = np.empty(o.shape, dtype=object)
+        for idx in np.ndindex(o.shape):
+            out[idx] = pool[o[idx]] if o[idx] >= 0 else float(fill)
+        result.append(out)
+    return result
+
+
+# --------------------------------------------------------------------------------------------
+# control flow and small linear algebra
+
+
+MAX_UNROLL = 64  # scan lengths and while trip counts evaluated entry by entry, unrolled
+
+
+def _cond(eqn, vals, n_seeds, notes):
+    """Every branch entry by entry, and each output entry selected by the index (a constant
+    index takes its branch only), as ``vmap`` of ``cond`` does with a per-seed predicate."""
+    index, ops = vals[0], vals[1:]
+    branches = eqn.params["branches"]
+    idx = index[()] if index.ndim == 0 else None
+    if B.is_const(idx):
+        br = branches[int(np.clip(idx, 0, len(branches) - 1))]
+        return _eval(br.jaxpr, [_const(np.asarray(c)) for c in br.consts], ops, n_seeds, notes)
+    outs = [_eval(br.jaxpr, [_const(np.asarray(c)) for c in br.consts], ops, n_seeds, notes)
+            for br in branches]
+    idx = jnp.clip(idx, 0, len(branches) - 1)
+    result = []
+    for k, var in enumerate(eqn.outvars):
+        out = np.empty(var.aval.shape, dtype=object)
+        for pos in np.ndindex(out.shape):
+            cases = [o[k][pos] for o in outs]
+            if all(c is cases[0] or (B.is_const(c) and B.is_const(cases[0]) and c == cases[0])
+                   for c in cases):
+                out[pos] = cases[0]
+            else:
+                out[pos] = jax.lax.select_n(idx, *[jnp.broadcast_to(jnp.asarray(
+                    c, var.aval.dtype), (n_seeds,)) for c in cases])
+        result.append(out)
+    return result
+
+
+def _scan(eqn, vals, n_seeds, notes):
+    """A scan of at most ``MAX_UNROLL`` steps, unrolled (a ``fori_loop`` with fixed bounds)."""
+    p = eqn.params
+    if p["length"] > MAX_UNROLL:
+        return vmapped(eqn, vals, n_seeds, notes)
+    body = p["jaxpr"]
+    consts_b = [_const(np.asarray(c)) for c in body.consts]
+    nc, nk = p["num_consts"], p["num_carry"]
+    consts, carry, xs = vals[:nc], vals[nc:nc + nk], vals[nc + nk:]
+    ys = []
+    steps = range(p["length"])
+    for i in (reversed(steps) if p["reverse"] else steps):
+        out = _eval(body.jaxpr, consts_b, [*consts, *carry, *[x[i] for x in xs]], n_seeds,
+                    notes)
+        carry, y = out[:nk], out[nk:]
+        ys.append(y)
+    if p["reverse"]:
+        ys = ys[::-1]
+    stacked = [np.stack([y[k] for y in ys]) if ys else
+               np.empty((0, *var.aval.shape[1:]), dtype=object)
+               for k, var in enumerate(eqn.outvars[nk:])]
+    return [*carry, *stacked]
+
+
+def _while(eqn, vals, n_seeds, notes):
+    """A while loop whose predicate is a constant at every step (a counter) is unrolled, up to
+    ``MAX_UNROLL`` steps; any other runs under ``vmap`` over the seeds."""
+    p = eqn.params
+    cj, bj = p["cond_jaxpr"], p["body_jaxpr"]
+    cn, bn = p["cond_nconsts"], p["body_nconsts"]
+    cc, bc, carry = vals[:cn], vals[cn:cn + bn], vals[cn + bn:]
+    cconsts = [_const(np.asarray(c)) for c in cj.consts]
+    bconsts = [_const(np.asarray(c)) for c in bj.consts]
+    for _ in range(MAX_UNROLL + 1):
+        pred = _eval(cj.jaxpr, cconsts, [*cc, *carry], n_seeds, set())[0][()]
+        if not B.is_const(pred):
+            break
+        if not pred:
+            return carry
+        carry = _eval(bj.jaxpr, bconsts, [*bc, *carry], n_seeds, notes)
+    return vmapped(eqn, vals, n_seeds, notes)
+
+
+def _linear_solve(eqn, vals, n_seeds, notes):
+    """``custom_linear_solve`` (``jnp.linalg.solve``): its ``solve`` jaxpr entry by entry."""
+    lengths, jaxprs = eqn.params["const_lengths"], eqn.params["jaxprs"]
+    start = lengths.matvec + lengths.vecmat
+    consts = vals[start:start + lengths.solve]
+    b = vals[sum(lengths):]
+    solve = jaxprs.solve
+    return _eval(solve.jaxpr, [_const(np.asarray(c)) for c in solve.consts], [*consts, *b],
+                 n_seeds, notes)
+
+
+_CONTROL: dict[str, Callable] = {"cond": _cond, "scan": _scan, "while": _while,
+                                 "custom_linear_solve": _linear_solve}
+
+
+def _cholesky(vals, **_):
+    a = vals[0]
+    low = B.cholesky(tuple(tuple(row) for row in a))
+    out = np.empty(a.shape, dtype=object)
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[i, j] = low[i][j]
+    return out
+
+
+def _triangular_solve(vals, *, left_side, lower, transpose_a, conjugate_a, unit_diagonal,
+                      **_):
+    """op(a) x = b (left side) or x op(a) = b, a triangular, by substitution with one
+    reciprocal per diagonal entry."""
+    a, b = vals
+    if a.ndim != 2 or b.ndim != 2:
+        raise NotEntrywise("triangular_solve with batch dimensions")
+    m = a.T if transpose_a else a
+    low = lower != transpose_a
+    if not left_side:  # x m = b  <=>  m^T x^T = b^T
+        return _triangular_solve([m.T, b.T], left_side=True, lower=not low, transpose_a=False,
+                                 conjugate_a=False, unit_diagonal=unit_diagonal).T
+    n = m.shape[0]
+    inv = [1.0 if unit_diagonal else B.div(1.0, m[i, i]) for i in range(n)]
+    order = list(range(n)) if low else list(reversed(range(n)))
+    x = np.empty(b.shape, dtype=object)
+    for col in range(b.shape[1]):
+        done: list = []
+        for i in order:
+            acc = b[i, col]
+            for k in done:
+                acc = B.sub(acc, B.mul(m[i, k], x[k, col]))
+            x[i, col] = B.mul(acc, inv[i])
+            done.append(i)
+    return x
+
+
+def _barrier(vals, **_):
+    """``optimization_barrier`` in a per-seed function: ``_batch.barrier`` of its entries (a
+    stage boundary for ``_batch.staged``)."""
+    marked = B.barrier([tuple(np.ravel(v)) for v in vals])
+    out = []
+    for entries, v in zip(marked, vals, strict=True):
+        o = np.empty(v.size, dtype=object)
+        for k, e in enumerate(entries):
+            o[k] = e
+        out.append(o.reshape(v.shape))
+    return out
+
+
+_STRUCTURAL.update({"cholesky": _cholesky, "triangular_solve": _triangular_solve,
+                    "optimization_barrier": _barrier, "stop_gradient": lambda vals, **_: vals[0]})
+
+
 def uncovered(fun: Callable, *example_args) -> str | None:
-    """Why ``entrywise`` does not cover ``fun`` at ``example_args`` (one line), or None if it
-    does. Traces ``fun`` (no compilation, no evaluation): callable at build time."""
-    try:
-        entrywise(fun, *example_args)
-    except NotEntrywise as exc:
-        return str(exc)
-    return None
+    """What of ``fun`` runs under ``vmap`` over the seeds instead of entry by entry (one line:
+    the primitives), or None: all of it is evaluated entry by entry. Traces only (no
+    compilation): callable when a filter is built."""
+    run = entrywise(fun, *example_args)
+    notes: set = set()
+    shapes = [jax.ShapeDtypeStruct((*jnp.shape(a), 2), jnp.result_type(a)) for a in example_args]
+    jax.eval_shape(lambda *a: (run(*[entries_of(x) for x in a], notes=notes), 0.0)[1], *shapes)
+    return (", ".join(sorted(notes)) + " under vmap over the seeds") if notes else None
 
 
-def seeds_last(fun: Callable, *example_args) -> Callable | None:
-    """``fun`` on (*shape, S) arrays entry by entry, or None where ``entrywise`` does not apply.
+def seeds_last(fun: Callable, *example_args) -> Callable:
+    """``fun`` on (*shape, S) arrays entry by entry (``entrywise``).
 
     The returned function takes and returns seeds-last arrays (or object arrays of entries,
     passed through); its outputs are object arrays of entries (``array_of`` to stack them).
     """
-    try:
-        run = entrywise(fun, *example_args)
-    except NotEntrywise:
-        return None
+    run = entrywise(fun, *example_args)
 
     def call(*args):
         return run(*[entries_of(a) for a in args])
@@ -309,20 +551,16 @@ def shared_entries(a, n_seeds: int) -> np.ndarray:
     return out
 
 
-def value_and_jacobian_fn(fun: Callable, n: int, *example_args) -> Callable | None:
+def value_and_jacobian_fn(fun: Callable, n: int, *example_args) -> Callable:
     """For fun (n,) -> (m,) per seed: ``run(x, *args)`` -> (fun(x) (m entries), its Jacobian
     (m x n matrix of entries)) at x (n entries); ``args`` are shared by every seed and shaped
-    like ``example_args``. None where ``entrywise`` does not cover fun (use
-    ``_batch.value_and_jacobian``). Traced once here; ``run`` only evaluates.
+    like ``example_args``. Traced once here; ``run`` only evaluates.
 
     The forward-mode derivative is traced entry by entry, so its structural zeros and constant
     entries (d(x + dt v)/dv = dt) are folded while tracing: nothing to probe, nothing computed
     for them.
     """
-    try:
-        ew = entrywise(*_with_jacobian(fun, n, example_args))
-    except NotEntrywise:
-        return None
+    ew = entrywise(*_with_jacobian(fun, n, example_args))
 
     def run(x: B.Vec, *args):
         n_seeds = next(e.shape[0] for e in x if not B.is_const(e))

@@ -264,27 +264,19 @@ def model_jacobian(fun, n: int, args: tuple) -> Callable:
     """x (n entries) -> (fun(x) (m entries), its Jacobian (m x n entries)) for fun (n,) -> (m,)
     per seed, ``args`` shared by every seed; traced once here.
 
-    Entry by entry where ``_entrywise`` covers fun (its zeros and constants folded while
-    tracing); otherwise ``vmap(jacfwd)`` of fun over the seeds, every entry computed (no
-    structure is guessed from samples: a branch of a ``cond`` may change it).
-    ``jacobian_note`` says which of the two a model gets.
+    Entry by entry (``_entrywise``: the Jacobian's zeros and constants folded while tracing,
+    nothing guessed from samples); what ``_entrywise`` does not cover runs under ``vmap`` over
+    the seeds, equation by equation (``jacobian_note`` names it).
     """
     ew = EW.value_and_jacobian_fn(fun, n, *args)
-    if ew is not None:
-        return lambda x: ew(x, *args)
-
-    def dense(x):
-        fx, J = B.value_and_jacobian(fun, B.vec_to_array(x), *args)
-        return B.vec(fx), B.from_array(J)
-
-    return dense
+    return lambda x: ew(x, *args)
 
 
 def jacobian_note(label: str, fun, n: int, *example_args) -> tuple[str, ...]:
     """() where ``model_jacobian(fun, n, args)`` runs entry by entry, else a one-line note of
     the fallback (for a run's diagnostics). Traces fun only: call it when building a filter."""
     why = EW.jacobian_uncovered(fun, n, *example_args)
-    return () if why is None else (f"{label}: vmap(jacfwd) over the seeds ({why})",)
+    return () if why is None else (f"{label}: {why}",)
 
 
 def model_args(system, config: EKFConfig) -> tuple:

@@ -223,19 +223,13 @@ def _model_part(vf, xp: B.Vec, src, u, tab: B.Tableau, h: float, substeps: int):
     vf(x, src, u) from xp (n entries); (n, S).
 
     vf is evaluated entry by entry (``_entrywise``: A(theta) x + G(theta) f(x) with the
-    design's constant matrices folded, no (S, n, n) products); a model that ``_entrywise``
-    does not cover runs under ``vmap`` instead.
+    design's constant matrices folded, no (S, n, n) products; what it does not cover runs
+    under ``vmap``, equation by equation).
     """
     n_seeds = src.shape[-1]
     examples = [jnp.zeros(src.shape[:-1])] + ([] if u is None else [jnp.zeros(u.shape)])
     per_seed = (lambda xs, ss: vf(xs, ss, None)) if u is None else vf
     ew = EW.seeds_last(per_seed, jnp.zeros(len(xp)), *examples)
-    if ew is None:
-        batched = jax.vmap(lambda xs, ss: vf(xs, ss, u), in_axes=(1, 1), out_axes=1)
-        xn = B.vec_to_array(xp)
-        for _ in range(substeps):
-            xn = B.rk_step(lambda z_: batched(z_, src), xn, h, tab)
-        return xn
     extra = [EW.entries_of(src)]
     if u is not None:  # the same input for every seed
         extra.append(EW.shared_entries(u, n_seeds))
@@ -281,7 +275,7 @@ def nlpv_observer_seeds_last(embedding, design: Design, config: NLPVConfig, *,
     src_ex = jnp.zeros(p if config.scheduling == "propagated" else len(embedding.theta_names))
     why = EW.uncovered(vf if with_u else (lambda xs, ss: vf(xs, ss, None)), jnp.zeros(n), src_ex,
                        *([jnp.zeros(sys.n_inputs)] if with_u else []))
-    notes = () if why is None else (f"model part: vmap over the seeds ({why})",)
+    notes = () if why is None else (f"model part: {why}",)
     cache: dict = {}
 
     def init(x0, n_seeds):

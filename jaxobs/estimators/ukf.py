@@ -172,76 +172,21 @@ def _sigma_entries(xv: B.Vec, P: B.Mat, spread: float):
     return [B.vadd(xv, d) for d in offsets], offsets
 
 
-class _Rows(NamedTuple):
-    """A per-seed vector kept as its entries while a jaxpr is evaluated (``_eval_on_entries``)."""
-
-    entries: tuple
-
-
-def _eval_on_entries(jaxpr, consts, args):
-    """Evaluate ``jaxpr``; an argument given as ``_Rows`` is indexed entry by entry.
-
-    ``x[i]`` (a ``slice`` then ``squeeze``) of a ``_Rows`` value is the entry itself, not a
-    slice of a freshly stacked array: two sigma points that share a coordinate then feed the
-    *same* value into the model, and the common-subexpression elimination of ``_batch.staged``
-    computes what depends only on shared coordinates once. The Cholesky factor is lower
-    triangular, so the two points along its column i keep coordinates 0..i-1 of x: for the arm
-    (angles first) the points along the velocity columns share every sin and cos with x, and
-    half of the transcendentals of the 9 points are computed once.
-    """
-    from jax.extend import core as jcore
-
-    env = {}
-
-    def read(v):
-        return v.val if isinstance(v, jcore.Literal) else env[v]
-
-    def dense(a):
-        return jnp.stack([jnp.asarray(e) for e in a.entries]) if isinstance(a, _Rows) else a
-
-    env.update(zip(jaxpr.constvars, consts, strict=True))
-    env.update(zip(jaxpr.invars, args, strict=True))
-    for eqn in jaxpr.eqns:
-        vals = [read(v) for v in eqn.invars]
-        name, p = eqn.primitive.name, eqn.params
-        if name == "slice" and isinstance(vals[0], _Rows) and len(p["start_indices"]) == 1:
-            step = (p["strides"] or (1,))[0]
-            outs = [_Rows(vals[0].entries[p["start_indices"][0]:p["limit_indices"][0]:step])]
-        elif name == "squeeze" and isinstance(vals[0], _Rows) and len(vals[0].entries) == 1:
-            outs = [vals[0].entries[0]]
-        else:  # dots as unrolled sums, as everywhere on the seeds-last path
-            outs = B._bind(eqn, [dense(a) for a in vals], True)
-        env.update(zip(eqn.outvars, outs, strict=True))
-    return [dense(read(v)) for v in jaxpr.outvars]
-
-
 def _through(fun: Callable, points, *args):
     """fun (per-seed (n,) -> (m,)) at each sigma point, seeds last: K vectors of (S,) entries.
 
     Each point is evaluated entry by entry (``_entrywise``: every per-seed intermediate array
-    is held as its entries, constants folded; for a model with matrix products 332 -> 231 ns
-    per seed-step, the arm's scalar model unchanged), or, for a model that ``_entrywise`` does
-    not cover, on its entries vmapped over the seeds (``_eval_on_entries``). Points that share
-    a coordinate share its entry, and ``_batch.staged`` computes what depends only on shared
-    coordinates once and stacks the transcendentals of all points into one operation per kind.
+    is held as its entries, constants folded; what it does not cover runs under ``vmap`` over
+    the seeds, equation by equation). Points that share a coordinate share its entry, and
+    ``_batch.staged`` computes what depends only on shared coordinates once (the Cholesky
+    factor is lower triangular, so the two points along its column i keep coordinates 0..i-1
+    of x) and stacks the transcendentals of all points into one operation per kind.
     """
     n = len(points[0])
     ew = EW.seeds_last(fun, jnp.zeros(n), *args)
-    if ew is not None:  # entry by entry (``_entrywise``): constants folded, nothing stacked
-        n_seeds = _seeds_shape(points[0])[0]
-        shared = [EW.shared_entries(a, n_seeds) for a in args]
-        return [tuple(ew(EW.entries_of(list(v)), *shared)) for v in points]
-    closed = jax.make_jaxpr(fun)(jnp.zeros(n), *args)
-
-    def one(entries, *a):
-        return _eval_on_entries(closed.jaxpr, closed.consts, [_Rows(tuple(entries)), *a])[0]
-
-    cols = jax.vmap(one, in_axes=(0,) + (None,) * len(args), out_axes=1)
-    out = []
-    for v in points:
-        entries = [jnp.broadcast_to(jnp.asarray(e), _seeds_shape(v)) for e in v]
-        out.append(B.vec(cols(tuple(entries), *args)))
-    return out
+    n_seeds = _seeds_shape(points[0])[0]
+    shared = [EW.shared_entries(a, n_seeds) for a in args]
+    return [tuple(ew(EW.entries_of(list(v)), *shared)) for v in points]
 
 
 def _seeds_shape(v: B.Vec) -> tuple:
@@ -317,7 +262,7 @@ def through_note(label: str, fun: Callable, n: int, *example_args) -> tuple[str,
     """() where ``_through`` evaluates fun at the sigma points entry by entry, else a one-line
     note of its fallback (``vmap`` over the seeds)."""
     why = EW.uncovered(fun, jnp.zeros(n), *example_args)
-    return () if why is None else (f"{label}: vmap over the seeds at each sigma point ({why})",)
+    return () if why is None else (f"{label}: {why}",)
 
 
 def seeds_last_filter(system, config: EKFConfig, update: Callable, predict: Callable,

@@ -48,8 +48,19 @@ def while_loop(x):
     return jax.lax.while_loop(lambda c: c[0] < 3, body, (0, x))[1] - x
 
 
+def fixed_point(x):  # a while loop whose trip count depends on the seed's state
+    def body(c):
+        return c[0] + 1, 0.5 * jnp.cos(c[1]) + 0.1 * x
+
+    return jax.lax.while_loop(lambda c: (c[0] < 50) & (jnp.max(jnp.abs(c[1] - body(c)[1]))
+                                                       > 1e-12), body, (0, x))[1] - x
+
+
 MODELS = {"gather": gather, "solve": solve, "cond": cond, "fori_loop": fori,
-          "while_loop": while_loop}
+          "while_loop": while_loop, "fixed_point": fixed_point}
+#: what runs under vmap over the seeds (the rest is evaluated entry by entry)
+FALLBACK = {"solve": "primitive 'gather', primitive 'lu'",
+            "fixed_point": "primitive 'while'"}
 PLAIN = {"ekf": E.ekf, "ekf-cd": E.ekf_cd, "iekf": IE.iekf, "ukf": UK.ukf}
 
 
@@ -78,7 +89,8 @@ def check_batched(sc, estimator, plain, **options):
 def test_each_construct_through_the_ekf(model):
     sc = scenario(MODELS[model])
     notes = check_batched(sc, "ekf", E.ekf(sc.system, E.config_for(sc)))
-    assert len(notes) == 1 and notes[0].startswith("transition: vmap(jacfwd)"), notes
+    want = [f"transition: {FALLBACK[model]} under vmap over the seeds"] if model in FALLBACK else []
+    assert notes == want
 
 
 @pytest.mark.parametrize("estimator", ["ekf-cd", "iekf", "ukf"])
@@ -87,7 +99,7 @@ def test_every_construct_through_each_filter(estimator):
     plain = PLAIN[estimator](sc.system, E.config_for(sc, solver="heun"))
     options = {"solver": "heun"} if estimator == "ekf-cd" else {}
     notes = check_batched(sc, estimator, plain, **options)
-    assert len(notes) == 1 and "vmap" in notes[0], notes
+    assert len(notes) == 1 and "'lu'" in notes[0] and "'while'" in notes[0], notes
 
 
 def test_every_construct_through_the_nlpv_observer():
@@ -109,7 +121,7 @@ def test_every_construct_through_the_nlpv_observer():
     cfg = NL.nlpv_config(sc.dt, solver="heun")
     plain = NL.nlpv_observer(user, design, cfg, use_input=False)
     notes = check_batched(sc, "nlpv", plain, design=design, embedding=user, solver="heun")
-    assert len(notes) == 1 and notes[0].startswith("model part: vmap"), notes
+    assert notes == [], notes  # the solve with a constant matrix: its LU folded
 
 
 def test_every_construct_through_the_mhe():
@@ -121,7 +133,6 @@ def test_every_construct_through_the_mhe():
 
 
 def test_montecarlo_reports_the_fallback():
-    out = montecarlo("ekf", scenario=scenario(while_loop), seeds=3)
+    out = montecarlo("ekf", scenario=scenario(fixed_point), seeds=3)
     assert out["diverged"] == 0
-    assert out["fallback"] == ["transition: vmap(jacfwd) over the seeds (primitive 'while' is "
-                               "not evaluated entry by entry)"]
+    assert out["fallback"] == ["transition: primitive 'while' under vmap over the seeds"]

@@ -53,24 +53,38 @@ def test_entries_in_and_out():
     np.testing.assert_array_equal(EW.array_of(const, S), np.zeros((2, S)))
 
 
-@pytest.mark.parametrize("fun", [
-    lambda x: x[jnp.array([0, 2])],                         # gather
-    lambda x: jax.lax.fori_loop(0, 3, lambda i, v: v * 2.0, x),  # while loop
-    lambda x: jnp.linalg.solve(jnp.eye(3) + jnp.outer(x, x), x),
+@pytest.mark.parametrize(("fun", "fallback"), [
+    (lambda x: x[jnp.array([0, 2])], None),                            # gather, moved entries
+    (lambda x: jax.lax.fori_loop(0, 3, lambda i, v: v * 2.0, x), None),  # scan, unrolled
+    (lambda x: jax.lax.cond(x[0] > 0, jnp.sin, jnp.cos, x), None),     # both branches, select
+    (lambda x: jax.lax.while_loop(lambda v: jnp.max(v) < 5.0, lambda v: v * 2.0, x), "'while'"),
+    (lambda x: jnp.linalg.solve(jnp.eye(3) + jnp.outer(x, x), x), "'lu'"),
+    (lambda x: jax.scipy.linalg.cho_solve(
+        (jnp.linalg.cholesky(jnp.eye(3) + jnp.outer(x, x)), True), x), None),
+    (lambda x: jax.scipy.linalg.solve_triangular(jnp.eye(3) + jnp.outer(x, x), x,
+                                                 lower=False, trans=1), None),
 ])
-def test_not_covered_is_reported(fun):
-    with pytest.raises(EW.NotEntrywise):
-        EW.entrywise(fun, jnp.zeros(3))
-    assert EW.seeds_last(fun, jnp.zeros(3)) is None
+def test_covered_or_under_vmap(fun, fallback):
+    """Each function equals vmap; what is not evaluated entry by entry is named."""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.uniform(0.5, 2.0, size=(3, S))) * jnp.asarray([1.0, -1.0, 1.0])[:, None]
+    why = EW.uncovered(fun, jnp.zeros(3))
+    assert (why is None) if fallback is None else (fallback in why), why
+    got = EW.array_of(EW.seeds_last(fun, jnp.zeros(3))(x), S)
+    want = jax.vmap(fun, in_axes=1, out_axes=-1)(x)
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-14)
 
 
-def test_closing_over_a_traced_value_is_reported():
+def test_a_traced_value_closed_over_is_shared_by_every_seed():
+    """A parameter traced by grad or jit and closed over by the model (not an argument)."""
+    x = jnp.asarray(np.random.default_rng(4).normal(size=(3, S)))
+
     def outer(c):
-        with pytest.raises(EW.NotEntrywise, match="traced"):
-            EW.entrywise(lambda x: x * c, jnp.zeros(3))
-        return c
+        got = EW.array_of(EW.seeds_last(lambda v: jnp.sin(v) * c, jnp.zeros(3))(x), S)
+        return jnp.sum(got)
 
-    jax.jit(outer)(1.0)
+    np.testing.assert_allclose(jax.jit(outer)(2.0), 2.0 * jnp.sum(jnp.sin(x)), rtol=1e-14)
+    np.testing.assert_allclose(jax.grad(outer)(2.0), jnp.sum(jnp.sin(x)), rtol=1e-14)
 
 
 def test_inside_a_trace_constants_still_fold():
@@ -100,4 +114,5 @@ def test_value_and_jacobian_folds_structural_entries():
     want_J = jax.vmap(jax.jacfwd(euler), in_axes=(1, None), out_axes=2)(jnp.stack(x), u)
     np.testing.assert_allclose(EW.array_of(EW.entries_of(list(fx)), S), want_f, rtol=1e-15)
     np.testing.assert_allclose(J[1][0], want_J[1, 0], rtol=1e-15)
-    assert EW.value_and_jacobian_fn(lambda z: z[jnp.array([1, 0])], 2) is None  # a gather
+    _, J = EW.value_and_jacobian_fn(lambda z: z[jnp.array([1, 0])], 2)(x)  # a gather
+    assert J == ((0.0, 1.0), (1.0, 0.0))
