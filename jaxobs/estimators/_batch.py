@@ -275,12 +275,14 @@ def barrier(tree):
     which XLA:CPU drops, so it never changes a value.
     """
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    idx = [i for i, a in enumerate(leaves) if not is_const(a)]
-    if idx:
-        vals = jax.lax.optimization_barrier([leaves[i] for i in idx])
-        leaves = list(leaves)
-        for i, v in zip(idx, vals, strict=True):
-            leaves[i] = v
+    first: dict = {}  # one barrier operand per distinct array (mirrored entries stay shared)
+    for a in leaves:
+        if not is_const(a):
+            first.setdefault(id(a), a)
+    if first:
+        vals = dict(zip(first, jax.lax.optimization_barrier(list(first.values())),
+                        strict=True))
+        leaves = [a if is_const(a) else vals[id(a)] for a in leaves]
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 

@@ -58,6 +58,63 @@ def staged_step(raw_step: Callable, cache: dict, *args):
     return cache[key](*args)
 
 
+def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> SeedsLastEstimator:
+    """The seeds-last estimator derived from a per-seed ``Estimator``: one transformation for
+    every filter.
+
+    The state is the per-seed state with the seeds as a last axis on every leaf (init: the
+    same start for every seed). ``step`` evaluates the per-seed step's jaxpr entry by entry
+    (``_entrywise``: small products unrolled, constants and zeros folded, what it does not
+    cover under ``vmap`` over the seeds equation by equation) and runs it through the fusion
+    plan of ``_batch.staged`` (on the CPU backend; elsewhere ``vmap`` of the step). A missing
+    input (u None) is a zero input, folded away. ``notes``: given, or the primitives that fall
+    back to ``vmap`` (``_entrywise.uncovered`` of the step, traced once here).
+    """
+    from jaxobs.estimators import _entrywise as EW
+
+    def per_seed(state, y, u, t):
+        return est.step(state, Observation(t, y, u))
+
+    def raw(state, y, u, t):
+        spec = [jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape[:-1], a.dtype), v)
+                for v in (state, y)]
+        run = EW.entrywise(per_seed, *spec, jax.ShapeDtypeStruct((est.n_inputs,), y.dtype),
+                           jax.ShapeDtypeStruct((), y.dtype))
+        n_seeds = y.shape[-1]
+        u_e = (EW._const(np.zeros(est.n_inputs)) if u is None
+               else EW.shared_entries(u, n_seeds))
+        out = run(jax.tree_util.tree_map(EW.entries_of, state), EW.entries_of(y), u_e,
+                  EW.shared_entries(t, n_seeds))
+        return jax.tree_util.tree_map(
+            lambda e: EW.array_of(e, n_seeds), out,
+            is_leaf=lambda a: isinstance(a, np.ndarray) and a.dtype == object)
+
+    def vmapped_step(state, y, u, t):
+        uu = jnp.zeros(est.n_inputs, y.dtype) if u is None else u
+        return jax.vmap(lambda s_, y_: per_seed(s_, y_, uu, t), in_axes=-1, out_axes=-1)(state, y)
+
+    cache: dict = {}
+
+    def init(x0, n_seeds):
+        return jax.tree_util.tree_map(
+            lambda a: jnp.broadcast_to(a[..., None], (*a.shape, n_seeds)), est.init(x0))
+
+    def step(state, obs):
+        if jax.default_backend() != "cpu":
+            return vmapped_step(state, obs.y, obs.u, obs.t)
+        return staged_step(raw, cache, state, obs.y, obs.u, obs.t)
+
+    if notes is None:
+        x0 = jnp.zeros(est.n_states)
+        s0 = jax.eval_shape(est.init, x0)
+        why = EW.uncovered(per_seed, s0, jax.ShapeDtypeStruct((est.n_outputs,), jnp.float64),
+                           jax.ShapeDtypeStruct((est.n_inputs,), jnp.float64),
+                           jax.ShapeDtypeStruct((), jnp.float64))
+        notes = () if why is None else (f"step: {why}",)
+    return SeedsLastEstimator(init, step, est.n_states, est.n_outputs, est.n_inputs, est.name,
+                              notes)
+
+
 # steps per block of the seeds-first <-> seeds-last transposes; measured on the arm's EKF at
 # 1000 seeds: 32 steps 157, 128 steps 149, 512 steps 188 ns per seed-step
 TIME_CHUNK = 128

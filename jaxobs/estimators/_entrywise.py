@@ -523,8 +523,11 @@ def uncovered(fun: Callable, *example_args) -> str | None:
     compilation): callable when a filter is built."""
     run = entrywise(fun, *example_args)
     notes: set = set()
-    shapes = [jax.ShapeDtypeStruct((*jnp.shape(a), 2), jnp.result_type(a)) for a in example_args]
-    jax.eval_shape(lambda *a: (run(*[entries_of(x) for x in a], notes=notes), 0.0)[1], *shapes)
+    shapes = jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct((*jnp.shape(a), 2), jnp.asarray(a).dtype
+                                       if not hasattr(a, "dtype") else a.dtype), example_args)
+    jax.eval_shape(lambda a: (run(*jax.tree_util.tree_map(entries_of, a), notes=notes), 0.0)[1],
+                   shapes)
     return (", ".join(sorted(notes)) + " under vmap over the seeds") if notes else None
 
 

@@ -33,16 +33,14 @@ one step of the Euler transition, x+ = x + dt f(x, u), P+ = A P A^T + Q dt with 
 definite). This is the EKF of the peers (update then predict, Euler transition, filtered estimate).
 
 **Continuous-discrete form** (``ekf_cd``): the same Joseph update at each sample, and between
-samples the moment ODEs x' = f(x, u), P' = F P + P F^T + Q integrated by a fixed-step diffrax
-solver (``EKFConfig.solver``, ``substeps`` steps per sample interval).
+samples the moment ODEs x' = f(x, u), P' = F P + P F^T + Q integrated by the tableau of a diffrax
+fixed-step solver (``EKFConfig.solver``, ``substeps`` steps per sample interval;
+``integrate.propagate``: diffrax's arithmetic up to the order of the additions).
 
-Each form comes as a plain ``Estimator`` (one seed; ``base.run`` / ``base.run_batched``) and as a
-``SeedsLastEstimator`` (``ekf_seeds_last``, ``ekf_cd_seeds_last``; run with
-``run_seeds_last``): the fast Monte Carlo layout, seeds as the last axis, the small products
-unrolled with the structure of C, R, Q and of the Jacobian folded in at trace time, and XLA's
-fusion staged (``_batch.staged``). It gives the same numbers to round-off; the seeds-last
-continuous-discrete filter runs diffrax's tableau through ``_batch.rk_step`` (diffrax's own step
-carries its stage loop and adjoint wrappers, which the fusion staging cannot see into).
+Each form is one per-seed ``Estimator`` (``base.run`` / ``base.run_batched``); its seeds-last
+layout (``ekf_seeds_last``, ``ekf_cd_seeds_last``; run with ``run_seeds_last``), the fast Monte
+Carlo path, is derived from that step (``_batch_run.seeds_last_of``): the same numbers to
+round-off.
 """
 
 from __future__ import annotations
@@ -50,26 +48,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_positive
-from jaxobs.estimators import _batch as B
-from jaxobs.estimators import _entrywise as EW
-from jaxobs.estimators._batch_run import SeedsLastEstimator, staged_step
+from jaxobs.estimators._batch_run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator, StepOutput
-
-SOLVERS = {
-    "euler": diffrax.Euler,
-    "heun": diffrax.Heun,
-    "midpoint": diffrax.Midpoint,
-    "ralston": diffrax.Ralston,
-    "bosh3": diffrax.Bosh3,
-    "tsit5": diffrax.Tsit5,
-    "dopri5": diffrax.Dopri5,
-}
+from jaxobs.estimators.integrate import SOLVERS, propagate, tableau_for, transition
+from jaxobs.estimators.linalg import joseph_update, stage, symmetric
 
 
 class EKFConfig(NamedTuple):
@@ -163,7 +150,7 @@ class EKFState(NamedTuple):
     P: jax.Array
 
 
-def _model(system, use_input: bool):
+def model(system, use_input: bool):
     """f(x, u): the vector field, or the drift alone without input (u None or unused)."""
 
     def f(x, u):
@@ -172,21 +159,6 @@ def _model(system, use_input: bool):
         return system.drift(x)
 
     return f
-
-
-def _sym(P):
-    return 0.5 * (P + P.T)
-
-
-def _update(x, P, y, C, R):
-    """Joseph-form Kalman update: (x+, P+, innovation, NIS)."""
-    r = y - C @ x
-    PCt = P @ C.T
-    S = C @ PCt + R
-    K = jnp.linalg.solve(S, PCt.T).T
-    L = jnp.eye(x.shape[0]) - K @ C
-    P = _sym(L @ P @ L.T + K @ R @ K.T)
-    return x + K @ r, P, r, r @ jnp.linalg.solve(S, r)
 
 
 def _diagnostics(r, nis):
@@ -199,194 +171,76 @@ def ekf(system, config: EKFConfig) -> Estimator:
     Step k: update with y_k, report the filtered estimate x(t_k), predict to t_{k+1}.
     Diagnostics: innovation (p,), NIS ().
     """
+    return kalman_filter(system, config, linear_update(system, config),
+                         euler_predict(system, config), "ekf")
+
+
+def linear_update(system, config: EKFConfig) -> Callable:
+    """update(x, P, y): the Kalman update with the output C x (``linalg.joseph_update``)."""
     C, R = jnp.asarray(system.C), jnp.asarray(config.R)
+    return lambda x, P, y: joseph_update(x, P, y, C, R)
+
+
+def euler_predict(system, config: EKFConfig) -> Callable:
+    """predict(x, P, u): x+ = F(x, u) (the Euler transition), P+ = A P A^T + Q dt with
+    A = jacfwd(F)."""
+    F = transition(model(system, config.use_input), config.dt)
     Qd = jnp.asarray(config.Q) * config.dt
-    f = _model(system, config.use_input)
 
-    def transition(x, u):
-        return x + config.dt * f(x, u)
-
-    def init(x0):
-        return EKFState(x0, jnp.asarray(config.P0))
-
-    def step(state, obs):
-        x, P, r, nis = _update(state.x, state.P, obs.y, C, R)
-        A = jax.jacfwd(transition)(x, obs.u)
-        return (EKFState(transition(x, obs.u), _sym(A @ P @ A.T + Qd)),
-                StepOutput(x, _diagnostics(r, nis)))
-
-    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "ekf")
-
-
-def ekf_cd(system, config: EKFConfig) -> Estimator:
-    """The continuous-discrete EKF as a plain ``Estimator``: Joseph update at each sample, the
-    moment ODEs integrated by diffrax between samples (``config.solver``, ``config.substeps``)."""
-    C, R, Q = jnp.asarray(system.C), jnp.asarray(config.R), jnp.asarray(config.Q)
-    f = _model(system, config.use_input)
-    solver = SOLVERS[config.solver]()
-
-    def moments(t, state, u):
-        x, P = state
-        F, fx = jax.jacfwd(lambda z: (f(z, u), f(z, u)), has_aux=True)(x)
-        FP = F @ P
-        return fx, FP + FP.T + Q
-
-    term = diffrax.ODETerm(moments)
-
-    def init(x0):
-        return EKFState(x0, jnp.asarray(config.P0))
-
-    def step(state, obs):
-        x, P, r, nis = _update(state.x, state.P, obs.y, C, R)
-        sol = diffrax.diffeqsolve(
-            term, solver, 0.0, config.dt, config.dt / config.substeps, (x, P), args=obs.u,
-            saveat=diffrax.SaveAt(t1=True), stepsize_controller=diffrax.ConstantStepSize(),
-            max_steps=config.substeps, throw=False,
-        )
-        xn, Pn = (a[-1] for a in sol.ys)
-        return EKFState(xn, _sym(Pn)), StepOutput(x, _diagnostics(r, nis))
-
-    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "ekf-cd")
-
-
-# ---------------------------------------------------------------------------------------------
-# seeds-last fast path
-
-
-class EKFBatchState(NamedTuple):
-    """Seeds last: x (n, S); P as ``_batch.sym_pack_rows`` chunks of its upper triangle."""
-
-    x: jax.Array
-    P: tuple
-
-
-def model_jacobian(fun, n: int, args: tuple) -> Callable:
-    """x (n entries) -> (fun(x) (m entries), its Jacobian (m x n entries)) for fun (n,) -> (m,)
-    per seed, ``args`` shared by every seed; traced once here.
-
-    Entry by entry (``_entrywise``: the Jacobian's zeros and constants folded while tracing,
-    nothing guessed from samples); what ``_entrywise`` does not cover runs under ``vmap`` over
-    the seeds, equation by equation (``jacobian_note`` names it).
-    """
-    ew = EW.value_and_jacobian_fn(fun, n, *args)
-    return lambda x: ew(x, *args)
-
-
-def jacobian_note(label: str, fun, n: int, *example_args) -> tuple[str, ...]:
-    """() where ``model_jacobian(fun, n, args)`` runs entry by entry, else a one-line note of
-    the fallback (for a run's diagnostics). Traces fun only: call it when building a filter."""
-    why = EW.jacobian_uncovered(fun, n, *example_args)
-    return () if why is None else (f"{label}: {why}",)
-
-
-def model_args(system, config: EKFConfig) -> tuple:
-    """Example input arguments of the model (u (s,), or none without the input term)."""
-    return (jnp.zeros(system.n_inputs),) if config.use_input and system.n_inputs else ()
-
-
-def euler_transition(f, dt: float) -> Callable:
-    """The Euler transition z + dt f(z, u) as ``tr(z, *u)`` (u given, or none: no input term)."""
-
-    def tr(z, *uu):
-        return z + dt * f(z, uu[0] if uu else None)
-
-    return tr
-
-
-def euler_predict(system, config: EKFConfig, f) -> Callable:
-    """The EKF's (and the IEKF's) time update on seeds-last entries: x+ = x + dt f(x, u),
-    P+ = A P A^T + Q dt with A the Jacobian of the transition."""
-    Qm = B.const(np.asarray(config.Q) * config.dt)
-    tr = euler_transition(f, config.dt)
-
-    def predict(xv, P, u):
-        with_u = bool(config.use_input and system.n_inputs and u is not None)
-        fx, A = model_jacobian(tr, len(xv), (u,) if with_u else ())(xv)
-        return fx, B.madd(B.sandwich(B.barrier(A), P), Qm)
+    def predict(x, P, u):
+        A = stage(jax.jacfwd(F)(x, u))
+        return F(x, u), symmetric(A @ P @ A.T + Qd)
 
     return predict
 
 
-def _batch_update(xv, P, Y, Cm, Rm):
-    """Joseph update on seeds-last entries: (x+, P+ (symmetric), innovation, NIS)."""
-    n = len(xv)
-    r = B.vsub(Y, B.matvec(Cm, xv))
-    PCt = B.matmul_t(P, Cm)
-    S = B.madd(B.matmul_t_sym(Cm, B.transpose(PCt)), Rm)
-    Sinv = B.inverse(S) if len(S) <= 3 else B.solve_spd(S, B.eye(len(S)))
-    K, r, Sinv = B.barrier((B.matmul(PCt, Sinv), r, Sinv))
-    nis = B.dot(r, B.matvec(Sinv, r))
-    L = B.msub(B.eye(n), B.matmul(K, Cm))
-    P = B.madd(B.sandwich(L, P), B.matmul_t_sym(B.matmul(K, Rm), K))
-    return B.vadd(xv, B.matvec(K, r)), P, r, nis
+def kalman_filter(system, config: EKFConfig, update: Callable, predict: Callable, name: str,
+                  diagnostics: Callable = _diagnostics) -> Estimator:
+    """The step every Kalman-type filter here shares: ``update(x, P, y_k)`` -> (x, P, r, NIS,
+    *extra), report x(t_k), ``predict(x, P, u_k)`` -> (x, P) at t_{k+1}; ``diagnostics(r, NIS,
+    *extra)`` the per-step dict. State ``EKFState`` from (x0_hat, config.P0)."""
 
-
-_staged_step = staged_step  # the name the UKF and IEKF modules import
-
-
-def _seeds_last(system, config: EKFConfig, predict, name: str,
-                notes: tuple[str, ...] = ()) -> SeedsLastEstimator:
-    Cm, Rm = B.const(np.asarray(system.C)), B.const(config.R)
-    P0 = np.asarray(config.P0)
-
-    def raw_step(x, Pc, y, u):
-        xv, P, r, nis = _batch_update(B.vec(x), B.sym_unpack_rows(Pc), B.vec(y), Cm, Rm)
-        xv, P = B.barrier((xv, P))
-        xn, Pn = predict(xv, P, u)
-        return (B.vec_to_array(xn), B.sym_pack_rows(Pn), B.vec_to_array(xv),
-                B.vec_to_array(r), B.vec_to_array((nis,))[0])
-
-    cache: dict = {}
-
-    def init(x0, n_seeds):
-        return EKFBatchState(jnp.broadcast_to(x0[:, None], (x0.shape[0], n_seeds)),
-                             B.sym_pack_rows_numpy(P0, n_seeds))
+    def init(x0):
+        return EKFState(x0, jnp.asarray(config.P0))
 
     def step(state, obs):
-        xn, Pn, xf, r, nis = staged_step(raw_step, cache, state.x, state.P, obs.y, obs.u)
-        return EKFBatchState(xn, Pn), StepOutput(xf, _diagnostics(r, nis))
+        x, P, r, nis, *extra = stage(update(state.x, state.P, obs.y))
+        return (EKFState(*predict(x, P, obs.u)),
+                StepOutput(x, diagnostics(r, nis, *extra)))
 
-    return SeedsLastEstimator(init, step, system.n_states, system.n_outputs, system.n_inputs,
-                              name, notes)
+    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, name)
+
+
+def ekf_cd(system, config: EKFConfig) -> Estimator:
+    """The continuous-discrete EKF as a plain ``Estimator``: Joseph update at each sample, the
+    moment ODEs x' = f, P' = F P + P F^T + Q integrated between samples by the tableau of
+    ``config.solver`` with ``config.substeps`` steps (``integrate.propagate``)."""
+    Q = jnp.asarray(config.Q)
+    f = model(system, config.use_input)
+    tab = tableau_for(config.solver)
+
+    def predict(x, P, u):
+        def moments(state):
+            z, Pz = state
+            F, fx = jax.jacfwd(lambda v: (f(v, u),) * 2, has_aux=True)(z)
+            FP = stage(F) @ Pz
+            return fx, symmetric(FP + FP.T + Q)
+
+        return propagate(moments, (x, P), config.dt, tab, config.substeps)
+
+    return kalman_filter(system, config, linear_update(system, config), predict, "ekf-cd")
+
+
+# ---------------------------------------------------------------------------------------------
+# seeds-last fast path: derived from the per-seed steps
 
 
 def ekf_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
-    """``ekf`` in the seeds-last layout (run with ``_batch_run.run_seeds_last``)."""
-    f = _model(system, config.use_input)
-    notes = jacobian_note("transition", euler_transition(f, config.dt), system.n_states,
-                          *model_args(system, config))
-    return _seeds_last(system, config, euler_predict(system, config, f), "ekf", notes)
+    """``ekf`` in the seeds-last layout (run with ``_batch_run.run_seeds_last``), derived from
+    its per-seed step (``_batch_run.seeds_last_of``)."""
+    return seeds_last_of(ekf(system, config))
 
 
 def ekf_cd_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
-    """``ekf_cd`` in the seeds-last layout: the same diffrax tableau, stage by stage."""
-    f = _model(system, config.use_input)
-    Qm = B.const(config.Q)
-    tab = B.tableau_of(SOLVERS[config.solver]())
-    h = config.dt / config.substeps
-
-    def fz(z, *uu):
-        return f(z, uu[0] if uu else None)
-
-    def predict(xv, P, u):
-        with_u = bool(config.use_input and system.n_inputs and u is not None)
-        args = (u,) if with_u else ()
-        n = len(xv)
-        jac = model_jacobian(fz, n, args)
-
-        def moments(state):
-            x, Pu = state  # Pu: the upper triangle of P, in _batch.sym_index order
-            Pm = B.sym_from_upper(Pu)
-            fx, F = jac(x)
-            F = B.barrier(F)
-            FP = B.matmul(F, Pm)
-            dP = tuple(B.add(B.add(FP[i][j], FP[j][i]), Qm[i][j]) for i, j in B.sym_index(n))
-            return fx, dP
-
-        state = (xv, B.sym_upper(P))
-        for _ in range(config.substeps):
-            state = B.rk_step(moments, state, h, tab)
-        return state[0], B.sym_from_upper(state[1])
-
-    notes = jacobian_note("vector field", fz, system.n_states, *model_args(system, config))
-    return _seeds_last(system, config, predict, "ekf-cd", notes)
+    """``ekf_cd`` in the seeds-last layout, derived from its per-seed step."""
+    return seeds_last_of(ekf_cd(system, config))

@@ -21,8 +21,9 @@ explodes (tests/estimators/test_nlpv.py). The step is split in two (Lie splittin
    the estimate agrees with the measurement the injection vanishes, so its first-order error never
    biases a converged estimate; it only shapes the transient and the noise response. x+ is the
    step's estimate of x(t_k).
-2. the model part x^' = A(theta) x^ + G(theta) f(x^) + B(theta) u_k by a fixed-step diffrax
-   solver (``NLPVConfig.solver``, default Tsit5, ``substeps`` steps per interval). Between
+2. the model part x^' = A(theta) x^ + G(theta) f(x^) + B(theta) u_k by the tableau of a diffrax
+   fixed-step solver (``NLPVConfig.solver``, default Tsit5, ``substeps`` steps per interval;
+   ``integrate.propagate``). Between
    samples theta follows the output: with ``scheduling="propagated"`` (default) theta(t) =
    theta(y_k + C (x^(t) - x+)), the measured output carried forward by the observer's own
    prediction of its change. On the noise-free truth it equals theta(x(t)), so the truth is a
@@ -36,30 +37,24 @@ is 0.9993 (design as printed) and 0.9991 (gain bound 100) at dt = 1 ms and 0.997
 5 ms; the gains printed in the paper, for which A - L C itself has eigenvalues with real part
 ~1e3 at parts of the box, converge on the paper's trajectory at 1 ms and diverge at 5 ms.
 
-``nlpv_observer`` is the plain ``Estimator``; ``nlpv_observer_seeds_last`` the seeds-last fast
-path (``_batch_run.run_seeds_last``), the same steps with the small products unrolled, the
-model A(theta) x + G(theta) f(x) (+ B(theta) u) evaluated entry by entry (``_entrywise``: the
-design's constant matrices folded, their zeros free) and the solver's tableau run stage by stage
-(``_batch.rk_step``: diffrax's own step carries its stage loop and adjoint wrappers, which the
-fusion staging of ``_batch.staged`` cannot see into).
+``nlpv_observer`` is the per-seed ``Estimator``; ``nlpv_observer_seeds_last`` its seeds-last
+layout for Monte Carlo, derived from the same step (``_batch_run.seeds_last_of``: the model
+A(theta) x + G(theta) f(x) evaluated entry by entry, the design's constant matrices folded).
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
-import diffrax
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxobs._validation import JaxobsError, check_choice, check_positive
 from jaxobs.design.io import Design
-from jaxobs.estimators import _batch as B
-from jaxobs.estimators import _entrywise as EW
-from jaxobs.estimators._batch_run import SeedsLastEstimator, staged_step
+from jaxobs.estimators._batch_run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator, StepOutput
-from jaxobs.estimators.ekf import SOLVERS
+from jaxobs.estimators.integrate import SOLVERS, check_positive_int, propagate, tableau_for
+from jaxobs.estimators.linalg import small_inverse, stage
 
 SCHEDULING = ("propagated", "hold")
 
@@ -80,9 +75,7 @@ def nlpv_config(dt: float, *, solver: str = "tsit5", substeps: int = 1,
     check_positive("dt", dt)
     check_choice("solver", solver, tuple(SOLVERS))
     check_choice("scheduling", scheduling, SCHEDULING)
-    if int(substeps) != substeps or substeps < 1:
-        raise JaxobsError(f"substeps: expected a positive integer, got {substeps!r}")
-    return NLPVConfig(float(dt), solver, int(substeps), scheduling)
+    return NLPVConfig(float(dt), solver, check_positive_int("substeps", substeps), scheduling)
 
 
 def check_design(embedding, design: Design) -> None:
@@ -175,8 +168,9 @@ def nlpv_observer(embedding, design: Design, config: NLPVConfig, *,
     """The NLPV observer as a plain ``Estimator`` (module docstring).
 
     Step k: theta_k = theta(y_k), injection with L(theta_k) (backward Euler), report x+ as the
-    estimate of x(t_k), then the model part to t_{k+1} with diffrax. ``use_input=False`` drops
-    B(theta) u (exact for a zero input). Diagnostics: innovation y_k - C x^ (p,), theta (n_theta,).
+    estimate of x(t_k), then the model part to t_{k+1} (``integrate.propagate`` with the
+    tableau of ``config.solver``). ``use_input=False`` drops B(theta) u (exact for a zero
+    input). Diagnostics: innovation y_k - C x^ (p,), theta (n_theta,).
     """
     check_design(embedding, design)
     sys = embedding.system
@@ -186,8 +180,7 @@ def nlpv_observer(embedding, design: Design, config: NLPVConfig, *,
     gidx = jnp.asarray(design.gain_indices(), dtype=int)
     theta_out = embedding.scheduling_from_output
     vf = _vector_field(embedding, use_input, config.scheduling)
-    term = diffrax.ODETerm(lambda t, x, args: vf(x, *args))
-    solver = SOLVERS[config.solver]()
+    tab = tableau_for(config.solver)
     dt = config.dt
 
     def init(x0):
@@ -197,92 +190,16 @@ def nlpv_observer(embedding, design: Design, config: NLPVConfig, *,
         theta = theta_out(obs.y)
         L = Ls[0] + jnp.tensordot(theta[gidx], Ls[1:], axes=1)
         r = obs.y - C @ x
-        xp = x + L @ jnp.linalg.solve(jnp.eye(p) / dt + C @ L, r)
+        xp = stage(x + L @ (small_inverse(jnp.eye(p) / dt + C @ L) @ r))
         src = obs.y - C @ xp if config.scheduling == "propagated" else theta
-        sol = diffrax.diffeqsolve(
-            term, solver, 0.0, dt, dt / config.substeps, xp, args=(src, obs.u),
-            saveat=diffrax.SaveAt(t1=True), stepsize_controller=diffrax.ConstantStepSize(),
-            max_steps=config.substeps, throw=False,
-        )
-        return sol.ys[-1], StepOutput(xp, {"innovation": r, "theta": theta})
+        xn = propagate(lambda z: vf(z, src, obs.u), xp, dt, tab, config.substeps)
+        return xn, StepOutput(xp, {"innovation": r, "theta": theta})
 
     return Estimator(init, step, sys.n_states, sys.n_outputs, sys.n_inputs, "nlpv")
 
 
-def _inverse_small(M: B.Mat) -> B.Mat:
-    if len(M) <= 3:
-        return B.inverse(M)
-    # larger p: a batched solve on arrays (p x p per seed)
-    A = jnp.moveaxis(B.to_array(M), -1, 0)
-    inv = jnp.linalg.inv(A)
-    return B.from_array(jnp.moveaxis(inv, 0, -1))
-
-
-def _model_part(vf, xp: B.Vec, src, u, tab: B.Tableau, h: float, substeps: int):
-    """The model part of the step on seeds-last entries: ``substeps`` Runge-Kutta steps of
-    vf(x, src, u) from xp (n entries); (n, S).
-
-    vf is evaluated entry by entry (``_entrywise``: A(theta) x + G(theta) f(x) with the
-    design's constant matrices folded, no (S, n, n) products; what it does not cover runs
-    under ``vmap``, equation by equation).
-    """
-    n_seeds = src.shape[-1]
-    examples = [jnp.zeros(src.shape[:-1])] + ([] if u is None else [jnp.zeros(u.shape)])
-    per_seed = (lambda xs, ss: vf(xs, ss, None)) if u is None else vf
-    ew = EW.seeds_last(per_seed, jnp.zeros(len(xp)), *examples)
-    extra = [EW.entries_of(src)]
-    if u is not None:  # the same input for every seed
-        extra.append(EW.shared_entries(u, n_seeds))
-    xn = tuple(xp)
-    for _ in range(substeps):
-        xn = B.rk_step(lambda z_: tuple(ew(EW.entries_of(z_), *extra)), xn, h, tab)
-    return B.vec_to_array(xn, n_seeds)
-
-
 def nlpv_observer_seeds_last(embedding, design: Design, config: NLPVConfig, *,
                              use_input: bool = True) -> SeedsLastEstimator:
-    """``nlpv_observer`` in the seeds-last layout (run with ``_batch_run.run_seeds_last``)."""
-    check_design(embedding, design)
-    sys = embedding.system
-    n, p = sys.n_states, sys.n_outputs
-    Cm = B.const(np.asarray(sys.C))
-    Lc = [B.const(Lj) for Lj in design.gain_stack()]
-    gidx = design.gain_indices()
-    theta_out = embedding.scheduling_from_output
-    vf = _vector_field(embedding, use_input, config.scheduling)
-    tab = B.tableau_of(SOLVERS[config.solver]())
-    dt, h = config.dt, config.dt / config.substeps
-    inv_dt = B.const(np.eye(p) / dt)
-
-    def raw_step(x, _unused, y, u):
-        theta = jax.vmap(theta_out, in_axes=1, out_axes=1)(y)
-        th = B.vec(theta)
-        L = Lc[0]
-        for j, g in enumerate(gidx):
-            L = B.madd(L, B.mscale(th[g], Lc[j + 1]))
-        xv, Y = B.vec(x), B.vec(y)
-        r = B.vsub(Y, B.matvec(Cm, xv))
-        z = B.matvec(_inverse_small(B.madd(inv_dt, B.matmul(Cm, L))), r)
-        xp = B.barrier(B.vadd(xv, B.matvec(L, z)))
-        xpa = B.vec_to_array(xp)
-        src = (B.vec_to_array(B.vsub(Y, B.matvec(Cm, xp))) if config.scheduling == "propagated"
-               else theta)
-        with_u = use_input and sys.n_inputs > 0 and u is not None
-        xn = _model_part(vf, xp, src, u if with_u else None, tab, h, config.substeps)
-        return xn, None, xpa, B.vec_to_array(r), theta
-
-    with_u = use_input and sys.n_inputs > 0
-    src_ex = jnp.zeros(p if config.scheduling == "propagated" else len(embedding.theta_names))
-    why = EW.uncovered(vf if with_u else (lambda xs, ss: vf(xs, ss, None)), jnp.zeros(n), src_ex,
-                       *([jnp.zeros(sys.n_inputs)] if with_u else []))
-    notes = () if why is None else (f"model part: {why}",)
-    cache: dict = {}
-
-    def init(x0, n_seeds):
-        return jnp.broadcast_to(x0[:, None], (n, n_seeds))
-
-    def step(x, obs):
-        xn, _, xp, r, theta = staged_step(raw_step, cache, x, None, obs.y, obs.u)
-        return xn, StepOutput(xp, {"innovation": r, "theta": theta})
-
-    return SeedsLastEstimator(init, step, n, p, sys.n_inputs, "nlpv", notes)
+    """``nlpv_observer`` in the seeds-last layout (run with ``_batch_run.run_seeds_last``),
+    derived from its per-seed step (``_batch_run.seeds_last_of``)."""
+    return seeds_last_of(nlpv_observer(embedding, design, config, use_input=use_input))

@@ -89,7 +89,7 @@ def check_batched(sc, estimator, plain, **options):
 def test_each_construct_through_the_ekf(model):
     sc = scenario(MODELS[model])
     notes = check_batched(sc, "ekf", E.ekf(sc.system, E.config_for(sc)))
-    want = [f"transition: {FALLBACK[model]} under vmap over the seeds"] if model in FALLBACK else []
+    want = [f"step: {FALLBACK[model]} under vmap over the seeds"] if model in FALLBACK else []
     assert notes == want
 
 
@@ -135,4 +135,4 @@ def test_every_construct_through_the_mhe():
 def test_montecarlo_reports_the_fallback():
     out = montecarlo("ekf", scenario=scenario(fixed_point), seeds=3)
     assert out["diverged"] == 0
-    assert out["fallback"] == ["transition: primitive 'while' under vmap over the seeds"]
+    assert out["fallback"] == ["step: primitive 'while' under vmap over the seeds"]

@@ -105,8 +105,8 @@ def _scan_states(est_step, state0, y, u, t):
 
 
 def test_paper_scenario_15000_steps_covariance_and_errors():
-    """P stays symmetric positive definite over 15000 steps (plain: symmetrized Joseph form;
-    seeds last: only the upper triangle is stored), the fast path follows the plain one, and the
+    """P stays symmetric positive definite over 15000 steps (the upper triangle mirrored, in the
+    plain and the derived fast path), the fast path follows the plain one, and the
     errors over 5..15 s are of the order of the paper's EKF row."""
     sc = paper_scenario()
     tr = simulate(sc, 16)
@@ -122,12 +122,12 @@ def test_paper_scenario_15000_steps_covariance_and_errors():
 
     def fast_scan(y):
         state0 = fast.init(jnp.zeros(4), y.shape[0])
-        xs, packed = _scan_states(fast.step, state0, jnp.moveaxis(y, 0, -1), None, tr.t)
-        return jnp.moveaxis(xs, -1, 0), jnp.concatenate(list(packed), axis=1)  # (N+1, 10, S)
+        xs, Ps = _scan_states(fast.step, state0, jnp.moveaxis(y, 0, -1), None, tr.t)
+        return jnp.moveaxis(xs, -1, 0), Ps  # Ps (N+1, 4, 4, S)
 
-    x_hat, packed = jax.jit(fast_scan)(tr.y)
-    full = np.asarray(B.sym_unpack_array(jnp.moveaxis(packed, 1, 0)))  # (4, 4, N+1, S)
-    full = np.moveaxis(full, (0, 1), (2, 3))  # (N+1, S, 4, 4)
+    x_hat, Ps = jax.jit(fast_scan)(tr.y)
+    full = np.moveaxis(np.asarray(Ps), -1, 1)  # (N+1, S, 4, 4)
+    assert np.max(np.abs(full - np.swapaxes(full, 2, 3))) == 0.0
     assert np.linalg.eigvalsh(full.reshape(-1, 4, 4)).min() > 0
     np.testing.assert_allclose(full[:, 0], P0, rtol=1e-9, atol=1e-14)
     np.testing.assert_allclose(x_hat[0], x0, rtol=0, atol=1e-10)

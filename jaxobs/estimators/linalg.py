@@ -1,0 +1,67 @@
+"""The small fixed-size matrix algebra of the filters, per seed, written once.
+
+Each function takes one seed's arrays (x (n,), P (n, n), ...). The seeds-last fast path is
+derived from the same code (``_batch_run.seeds_last_of``: the step's jaxpr evaluated entry by
+entry), so these are written for that evaluation too:
+
+- ``symmetric(P)``: the upper triangle mirrored. Per seed it is a symmetrization; entry by
+  entry the lower entries *are* the upper ones, so the products that only fed the lower
+  triangle are never computed.
+- ``spd_inverse`` / ``spd_solve``: closed forms for p <= 2 (one division), a Cholesky
+  factorization with triangular solves otherwise; no pivoting (the matrices are innovation
+  covariances, symmetric positive definite), so nothing depends on the data's ordering.
+- ``stage(tree)``: a stage boundary (``lax.optimization_barrier``): the identity per seed; in
+  the derived step, what it marks is computed once and read by every consumer.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_solve
+
+
+def stage(tree):
+    """The identity, marking a stage boundary for the fusion plan of the fast path."""
+    return jax.lax.optimization_barrier(tree)
+
+
+def symmetric(P):
+    """(n, n) -> the symmetric matrix with P's upper triangle (mirrored below)."""
+    return jnp.triu(P) + jnp.triu(P, 1).T
+
+
+def spd_inverse(S):
+    """S^-1 of a symmetric positive definite (p, p) matrix: closed form for p <= 2."""
+    p = S.shape[0]
+    return small_inverse(S) if p <= 2 else spd_solve(S, jnp.eye(p, dtype=S.dtype))
+
+
+def small_inverse(M):
+    """M^-1 of a general (p, p) matrix: closed form for p <= 2 (the adjugate over the
+    determinant), ``jnp.linalg.inv`` (pivoted LU) otherwise."""
+    p = M.shape[0]
+    if p == 1:
+        return 1.0 / M
+    if p == 2:
+        inv_det = 1.0 / (M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0])
+        return jnp.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]]) * inv_det
+    return jnp.linalg.inv(M)
+
+
+def spd_solve(S, B):
+    """S^-1 B for symmetric positive definite S (p, p), B (p, k): Cholesky, two triangular
+    solves."""
+    L = jax.lax.linalg.cholesky(S, symmetrize_input=False)
+    return cho_solve((L, True), B)
+
+
+def joseph_update(x, P, y, C, R):
+    """The Kalman update of N(x (n,), P (n, n)) with y (p,) = C x + v, v ~ N(0, R), in Joseph
+    form: (x+, P+, innovation r (p,), NIS r^T S^-1 r ())."""
+    r = y - C @ x
+    PCt = P @ C.T
+    Sinv = spd_inverse(symmetric(C @ PCt + R))
+    K, r, Sinv = stage((PCt @ Sinv, r, Sinv))
+    L = jnp.eye(x.shape[0], dtype=x.dtype) - K @ C
+    return x + K @ r, symmetric(L @ P @ L.T + K @ R @ K.T), r, r @ Sinv @ r
