@@ -27,7 +27,7 @@ import numpy as np
 
 import jaxobs  # noqa: F401  (float64)
 from jaxobs.estimators import ekf as E
-from jaxobs.estimators._batch_run import run_seeds_last
+from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import run_batched
 from jaxobs.simulate import paper_scenario, simulate
 

@@ -23,7 +23,7 @@ import sys
 import numpy as np
 
 import jaxobs  # noqa: F401  (float64)
-from jaxobs.estimators._batch_run import run_seeds_last
+from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import run_batched
 from jaxobs.estimators.ekf import config_for
 from jaxobs.estimators.iekf import iekf, iekf_seeds_last

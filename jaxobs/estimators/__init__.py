@@ -1,12 +1,13 @@
 """Online estimation in JAX: each estimator an init + step + one ``lax.scan``, batched over seeds.
 
-``base`` holds the shared shape (``Estimator``, ``run``, ``run_batched``); ``_batch_run`` the
-seeds-last shape of the fast Monte Carlo path (``SeedsLastEstimator``, ``run_seeds_last``),
-built from the unrolled small-matrix algebra of ``_batch``. The Kalman-Bucy EKF is
-``jaxobs.estimators.ekf.ekf`` (not re-exported here: the name is its module's).
+``base`` holds the shared shape (``Estimator``, ``run``, ``run_batched``); ``_batching`` the
+seeds-last fast Monte Carlo path (``SeedsLastEstimator``, ``seeds_last_of``, ``run_seeds_last``),
+derived from each filter's per-seed step; ``linalg`` and ``integrate`` the building blocks.
+The Kalman-Bucy EKF is ``jaxobs.estimators.ekf.ekf`` (not re-exported here: the name is its
+module's).
 """
 
-from jaxobs.estimators._batch_run import SeedsLastEstimator, run_seeds_last
+from jaxobs.estimators._batching.run import SeedsLastEstimator, run_seeds_last, seeds_last_of
 from jaxobs.estimators.base import (
     EstimateResult,
     Estimator,
@@ -55,4 +56,5 @@ __all__ = [
     "run",
     "run_batched",
     "run_seeds_last",
+    "seeds_last_of",
 ]

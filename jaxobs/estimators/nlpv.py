@@ -38,7 +38,7 @@ is 0.9993 (design as printed) and 0.9991 (gain bound 100) at dt = 1 ms and 0.997
 ~1e3 at parts of the box, converge on the paper's trajectory at 1 ms and diverge at 5 ms.
 
 ``nlpv_observer`` is the per-seed ``Estimator``; ``nlpv_observer_seeds_last`` its seeds-last
-layout for Monte Carlo, derived from the same step (``_batch_run.seeds_last_of``: the model
+layout for Monte Carlo, derived from the same step (``run.seeds_last_of``: the model
 A(theta) x + G(theta) f(x) evaluated entry by entry, the design's constant matrices folded).
 """
 
@@ -51,7 +51,7 @@ import numpy as np
 
 from jaxobs._validation import JaxobsError, check_choice, check_positive
 from jaxobs.design.io import Design
-from jaxobs.estimators._batch_run import SeedsLastEstimator, seeds_last_of
+from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator, StepOutput
 from jaxobs.estimators.integrate import SOLVERS, check_positive_int, propagate, tableau_for
 from jaxobs.estimators.linalg import small_inverse, stage
@@ -200,6 +200,6 @@ def nlpv_observer(embedding, design: Design, config: NLPVConfig, *,
 
 def nlpv_observer_seeds_last(embedding, design: Design, config: NLPVConfig, *,
                              use_input: bool = True) -> SeedsLastEstimator:
-    """``nlpv_observer`` in the seeds-last layout (run with ``_batch_run.run_seeds_last``),
-    derived from its per-seed step (``_batch_run.seeds_last_of``)."""
+    """``nlpv_observer`` in the seeds-last layout (run with ``run.run_seeds_last``),
+    derived from its per-seed step (``run.seeds_last_of``)."""
     return seeds_last_of(nlpv_observer(embedding, design, config, use_input=use_input))

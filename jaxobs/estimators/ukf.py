@@ -14,7 +14,7 @@ prediction (x_{k|k-1}, P_{k|k-1}), updates with y_k (sigma points of the predict
 estimate through F, + Q dt). h is the system's output C x unless ``measurement`` is given.
 
 ``ukf`` is the per-seed ``Estimator`` (``base.run`` / ``base.run_batched``); ``ukf_seeds_last``
-its seeds-last layout for Monte Carlo, derived from the same step (``_batch_run.seeds_last_of``).
+its seeds-last layout for Monte Carlo, derived from the same step (``run.seeds_last_of``).
 With the linear output C x the unscented transform of h is exact, so the update is the
 (Joseph-form) Kalman update of the EKF (``linalg.joseph_update``); a nonlinear ``measurement``
 runs the sigma points through h.
@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxobs._validation import JaxobsError
-from jaxobs.estimators._batch_run import SeedsLastEstimator, seeds_last_of
+from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator
 from jaxobs.estimators.ekf import EKFConfig, kalman_filter, model
 from jaxobs.estimators.integrate import transition as integrate_transition
@@ -92,7 +92,7 @@ def transition(system, config: EKFConfig) -> Callable:
 
 
 # ---------------------------------------------------------------------------------------------
-# the filter (one seed; batched by vmap, or seeds last by ``_batch_run.seeds_last_of``)
+# the filter (one seed; batched by vmap, or seeds last by ``run.seeds_last_of``)
 
 
 def sigma_offsets(P, spread: float):
@@ -158,6 +158,6 @@ def ukf(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
 
 def ukf_seeds_last(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
                    measurement: Callable | None = None) -> SeedsLastEstimator:
-    """``ukf`` in the seeds-last layout (run with ``_batch_run.run_seeds_last``), derived from
-    its per-seed step (``_batch_run.seeds_last_of``)."""
+    """``ukf`` in the seeds-last layout (run with ``run.run_seeds_last``), derived from
+    its per-seed step (``run.seeds_last_of``)."""
     return seeds_last_of(ukf(system, config, params, measurement=measurement))

@@ -10,7 +10,7 @@ estimator once and returns a ``Prepared``: ``run(y)`` maps measurements y (S, N+
 grid, or a coarser one), and ``extra`` records its settings. ``register_estimator`` adds one
 (the lead adds "mhe", "ukf", "iekf" this way) without touching the rest of the study.
 
-The built-in entries run the seeds-last fast path (``_batch_run.run_seeds_last``); every chunk is
+The built-in entries run the seeds-last fast path (``run.run_seeds_last``); every chunk is
 padded to the same size so one compilation serves all, and each seed's numbers do not depend on
 the chunking. Divergence (a seed whose estimate holds NaN or inf) is counted by
 ``metrics.error_summary`` and reported, never averaged in.
@@ -72,7 +72,7 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int):
     again) and returns x_hat (S, N+1, n) as numpy. ``fallback_extra(est)`` is what to record
     of the parts that run under ``vmap``.
     """
-    from jaxobs.estimators._batch_run import run_seeds_last
+    from jaxobs.estimators._batching.run import run_seeds_last
 
     t = jnp.asarray(t)
     u_arg = None if u is None else jnp.asarray(u)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxobs.estimators import _batch_run as BR
+from jaxobs.estimators._batching import run as BR
 from jaxobs.estimators.base import StepOutput
 
 

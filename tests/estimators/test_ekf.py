@@ -8,9 +8,9 @@ import pytest
 import scipy.linalg
 
 from jaxobs import JaxobsError
-from jaxobs.estimators import _batch as B
 from jaxobs.estimators import ekf as E
-from jaxobs.estimators._batch_run import run_seeds_last
+from jaxobs.estimators._batching import entrywise as EW
+from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import Observation, run, run_batched
 from jaxobs.metrics import error_summary
 from jaxobs.simulate import paper_scenario, simulate
@@ -74,26 +74,28 @@ def test_continuous_discrete_ekf_on_a_linear_system_is_the_exact_discretization(
     np.testing.assert_allclose(run(E.ekf_cd(sys, cfg), y[0], t).x_hat, kf, atol=1e-10)
 
 
-def test_autodiff_jacobian_matches_finite_differences():
+def test_entrywise_jacobian_matches_finite_differences():
+    """The Jacobian of the arm's transition as the fast path computes it (entry by entry)."""
     sys = paper_scenario().system
     dt = 1e-3
 
-    @jax.jit
     def transition(x, u):
         return x + dt * sys.vector_field(x, u)
 
     rng = np.random.default_rng(4)
     X = rng.uniform(-2, 2, size=(4, 6))  # (n, S): six states, seeds last
     u = jnp.asarray([0.3, -0.7])
-    fx, J = B.value_and_jacobian(transition, jnp.asarray(X), u)
+    fx, J = EW.value_and_jacobian_fn(transition, 4, u)(tuple(jnp.asarray(X)), u)
+    assert J[0] == (1.0, 0.0, dt, 0.0)  # kinematic rows: constants, nothing computed
+    J = np.stack([np.stack([np.broadcast_to(e, (6,)) for e in row]) for row in J])
     h = 1e-6
     for s in range(X.shape[1]):
         fd = np.stack([(np.asarray(transition(jnp.asarray(X[:, s] + h * e), u))
                         - np.asarray(transition(jnp.asarray(X[:, s] - h * e), u))) / (2 * h)
                        for e in np.eye(4)], axis=1)
-        np.testing.assert_allclose(np.asarray(J[:, :, s]), fd, rtol=1e-7, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(fx[:, s]), transition(jnp.asarray(X[:, s]), u),
-                                   rtol=0, atol=1e-15)
+        np.testing.assert_allclose(J[:, :, s], fd, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(np.asarray([f[s] for f in fx]),
+                                   transition(jnp.asarray(X[:, s]), u), rtol=0, atol=1e-15)
 
 
 def _scan_states(est_step, state0, y, u, t):

@@ -1,11 +1,11 @@
-"""``_entrywise``: a per-seed function evaluated entry by entry equals it under ``vmap``."""
+"""``entrywise``: a per-seed function evaluated entry by entry equals it under ``vmap``."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxobs.estimators import _entrywise as EW
+from jaxobs.estimators._batching import entrywise as EW
 
 S = 6
 M = np.array([[0.0, 1.0, 0.0], [2.0, 0.0, -1.0], [0.0, 0.0, 3.0]])

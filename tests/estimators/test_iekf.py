@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import minimize
 
 from jaxobs import JaxobsError
-from jaxobs.estimators._batch_run import run_seeds_last
+from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import run, run_batched
 from jaxobs.estimators.ekf import config_for, ekf, ekf_seeds_last
 from jaxobs.estimators.iekf import iekf, iekf_seeds_last, iekf_update

@@ -13,7 +13,7 @@ from jaxobs import JaxobsError
 from jaxobs.design.defaults import arm_design_inputs
 from jaxobs.design.nlpv_lmi import design_nlpv
 from jaxobs.estimators import nlpv as NL
-from jaxobs.estimators._batch_run import run_seeds_last
+from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import run, run_batched
 from jaxobs.simulate import paper_scenario, simulate
 from jaxobs.systems.two_link_arm import arm_nlpv

@@ -1,12 +1,12 @@
-"""Vectorized sin/cos (``_trig``) against libm, and inside ``_batch.staged``."""
+"""Vectorized sin/cos (``_trig``) against libm, and inside ``fusion.staged``."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxobs.estimators import _batch as B
-from jaxobs.estimators import _trig
+from jaxobs.estimators._batching import fusion as B
+from jaxobs.estimators._batching import trig as _trig
 
 
 def ulps(got, want):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxobs import JaxobsError
-from jaxobs.estimators._batch_run import run_seeds_last
+from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import Observation, run, run_batched
 from jaxobs.estimators.ekf import config_for, ekf_config, ekf_seeds_last
 from jaxobs.estimators.ukf import (

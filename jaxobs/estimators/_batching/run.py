@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxobs.estimators._batching import entrywise as EW
+from jaxobs.estimators._batching.fusion import staged
 from jaxobs.estimators.base import (
     EstimateResult,
     Estimator,
@@ -46,15 +48,13 @@ class SeedsLastEstimator(eqx.Module):
 
 
 def staged_step(raw_step: Callable, cache: dict, *args):
-    """``raw_step(*args)`` through ``_batch.staged``, the plan built once per argument shapes
+    """``raw_step(*args)`` through ``fusion.staged``, the plan built once per argument shapes
     (kept in ``cache``, a dict the caller owns). Use it inside a seeds-last ``step``."""
-    from jaxobs.estimators import _batch as B
-
     key = tuple((tuple(a.shape), str(a.dtype)) if hasattr(a, "shape") else a
                 for a in jax.tree_util.tree_leaves(args, is_leaf=lambda a: a is None))
     if key not in cache:
         spec = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), args)
-        cache[key] = B.staged(raw_step, *spec)
+        cache[key] = staged(raw_step, *spec)
     return cache[key](*args)
 
 
@@ -64,14 +64,12 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
 
     The state is the per-seed state with the seeds as a last axis on every leaf (init: the
     same start for every seed). ``step`` evaluates the per-seed step's jaxpr entry by entry
-    (``_entrywise``: small products unrolled, constants and zeros folded, what it does not
+    (``entrywise``: small products unrolled, constants and zeros folded, what it does not
     cover under ``vmap`` over the seeds equation by equation) and runs it through the fusion
-    plan of ``_batch.staged`` (on the CPU backend; elsewhere ``vmap`` of the step). A missing
+    plan of ``fusion.staged`` (on the CPU backend; elsewhere ``vmap`` of the step). A missing
     input (u None) is a zero input, folded away. ``notes``: given, or the primitives that fall
     back to ``vmap`` (``_entrywise.uncovered`` of the step, traced once here).
     """
-    from jaxobs.estimators import _entrywise as EW
-
     def per_seed(state, y, u, t):
         return est.step(state, Observation(t, y, u))
 
@@ -81,8 +79,7 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
         run = EW.entrywise(per_seed, *spec, jax.ShapeDtypeStruct((est.n_inputs,), y.dtype),
                            jax.ShapeDtypeStruct((), y.dtype))
         n_seeds = y.shape[-1]
-        u_e = (EW._const(np.zeros(est.n_inputs)) if u is None
-               else EW.shared_entries(u, n_seeds))
+        u_e = np.zeros(est.n_inputs) if u is None else EW.shared_entries(u, n_seeds)
         out = run(jax.tree_util.tree_map(EW.entries_of, state), EW.entries_of(y), u_e,
                   EW.shared_entries(t, n_seeds))
         return jax.tree_util.tree_map(

@@ -20,7 +20,7 @@ branch, each output entry selected; a constant index takes its branch only), ``s
 each step (a counter; unrolled); the small linear algebra ``cholesky``, ``triangular_solve`` and
 ``custom_linear_solve`` (``jnp.linalg.solve``: its solve entry by entry; the pivoted ``lu`` of a
 matrix that varies by seed is not); ``optimization_barrier`` (a stage boundary,
-``_batch.barrier``). **Any other equation runs under ``vmap`` over the seeds** (``vmapped``: its
+``entries.barrier``). **Any other equation runs under ``vmap`` over the seeds** (``vmapped``: its
 operands stacked seeds last, the result split into entries again), so every per-seed function
 is evaluated, and ``uncovered`` names the primitives that took that path (a run's notes).
 A value the function closes over that is traced (a parameter under ``grad``) is shared by every
@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxobs.estimators import _batch as B
+from jaxobs.estimators._batching import entries as B
 
 
 class NotEntrywise(Exception):
@@ -74,7 +74,7 @@ def entries_of(x) -> np.ndarray:
 
 def array_of(entries: np.ndarray, n_seeds: int, dtype=jnp.float64):
     """An object array of entries -> an (*shape, S) array."""
-    flat = [B._materialize(e, n_seeds, dtype) for e in entries.ravel()]
+    flat = [B.materialize_entry(e, n_seeds, dtype) for e in entries.ravel()]
     if not flat:
         return jnp.zeros((*entries.shape, n_seeds), dtype)
     return jnp.stack(flat).reshape(*entries.shape, n_seeds)
@@ -97,7 +97,7 @@ def entrywise(fun: Callable, *example_args) -> Callable:
     """
     closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*example_args)
     out_tree = jax.tree_util.tree_structure(out_shape)
-    consts = [_const(np.asarray(c)) if B._is_concrete(c) else c for c in closed.consts]
+    consts = [_const(np.asarray(c)) if B.is_concrete(c) else c for c in closed.consts]
 
     def run(*args, notes: set | None = None):
         leaves = jax.tree_util.tree_leaves(args, is_leaf=lambda a: isinstance(a, np.ndarray))
@@ -501,8 +501,8 @@ def _triangular_solve(vals, *, left_side, lower, transpose_a, conjugate_a, unit_
 
 
 def _barrier(vals, **_):
-    """``optimization_barrier`` in a per-seed function: ``_batch.barrier`` of its entries (a
-    stage boundary for ``_batch.staged``)."""
+    """``optimization_barrier`` in a per-seed function: ``entries.barrier`` of its entries (a
+    stage boundary for ``fusion.staged``)."""
     marked = B.barrier([tuple(np.ravel(v)) for v in vals])
     out = []
     for entries, v in zip(marked, vals, strict=True):
@@ -565,7 +565,7 @@ def value_and_jacobian_fn(fun: Callable, n: int, *example_args) -> Callable:
     """
     ew = entrywise(*_with_jacobian(fun, n, example_args))
 
-    def run(x: B.Vec, *args):
+    def run(x: tuple, *args):
         n_seeds = next(e.shape[0] for e in x if not B.is_const(e))
         fx, J = ew(entries_of(list(x)), *[shared_entries(a, n_seeds) for a in args])
         return tuple(fx), tuple(tuple(row) for row in J)

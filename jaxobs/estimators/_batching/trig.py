@@ -13,7 +13,7 @@ libm: at most 1 ulp apart for |x| <= 1e3, 2 ulp near 1e5 (``tests/estimators/tes
 sin(-0.0) is +0.0 here. Arguments of magnitude ``LIMIT`` or more, NaN and infinities are not
 reduced accurately by this scheme: when any element of the array has one, the whole array goes
 to ``lax.sin`` / ``lax.cos`` instead (one ``lax.cond`` per call), so a diverged seed costs
-speed, never accuracy. ``_batch.staged`` computes every float64 sin and cos this way.
+speed, never accuracy. ``fusion.staged`` computes every float64 sin and cos this way.
 """
 
 from __future__ import annotations

@@ -1,0 +1,11 @@
+"""The seeds-last fast path of Monte Carlo runs, derived from a filter's per-seed step.
+
+- ``run``: ``seeds_last_of(estimator)`` (the transformation), ``run_seeds_last`` (one scan
+  over blocks of time steps, seeds-first arrays in and out);
+- ``entrywise``: a per-seed jaxpr evaluated entry by entry on (S,) arrays, constants folded,
+  with rules for the small fixed-size linear algebra and control flow; any other equation
+  under ``vmap`` over the seeds;
+- ``entries``: the constant-folding arithmetic of those entries;
+- ``fusion``: the XLA:CPU scheduling (``staged``), applied on the CPU backend only, with the
+  compiler facts it rests on; ``trig``: vectorized float64 sin/cos for it.
+"""

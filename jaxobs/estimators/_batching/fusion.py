@@ -1,0 +1,410 @@
+"""The XLA:CPU scheduling of the fast path: a jaxpr re-evaluated with a fusion plan (``staged``).
+
+Applied on the CPU backend only (``run.seeds_last_of``; any other backend runs ``vmap`` of the
+step). Measured with jax and jaxlib 0.10.2 on XLA:CPU (2-core AMD EPYC, AVX2); what the compiled
+HLO of an EKF step showed (``jit(f).lower(x).compile().as_text()``), the facts the plan rests on:
+
+1. XLA:CPU fuses every producer into each of its consumers, recomputing it per consumer and per
+   element of a broadcast (``jacfwd`` broadcasts the primal values over the tangent directions:
+   the arm's six sin/cos became about a hundred evaluations per seed-step), and it removes
+   ``lax.optimization_barrier`` before fusing. A ``lax.cond`` whose two branches are the same
+   function is kept, and its results are materialized buffers (``materialize``): each level of
+   expensive operations (transcendentals, divisions, square roots; those of one kind stacked
+   into one operation) is computed inside one, once per seed.
+2. A concatenate of more than ``MAX_STACK`` = 8 operands is no longer fused into one loop (one
+   kernel per operand): stage results are stacked in chunks of 8 (``stack_rows``).
+3. An elementwise loop with enough arithmetic per byte is split over threads; for one
+   seed-step's (k, S) arrays that costs more than it saves (the UKF: 289 against 302 ns per
+   seed-step, 308 against 453 ns of CPU time on 2 cores). XLA never splits a loop that may
+   update a buffer in place, so each stage is written into a buffer by a dynamic-update-slice
+   at an index read from the data and never folded (``_unpartitioned``).
+4. Small copies between stages are run by XLA:CPU's executor as separate tasks on its threads,
+   at a cost larger than the copies: a stage's results stay stacked and later stages read their
+   rows inside their own ``materialize`` (``_Row``).
+5. Float64 sin and cos are scalar libm calls (about 9.5 ns per element); ``trig.cis`` computes
+   both as vectorized arithmetic in one pass (about 5 ns).
+
+On another backend or jax version these facts need measuring again (``benchmarks/ekf.py``).
+``entries.barrier`` (``linalg.stage`` in a per-seed step) marks further stage boundaries.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxobs.estimators._batching.entries import is_concrete
+from jaxobs.estimators._batching.trig import cis
+
+MAX_STACK = 8  # XLA:CPU fuses a concatenate of at most 8 operands into one loop
+
+
+def _dot_as_sums(lhs, rhs, dimension_numbers, preferred_element_type=None, **_):
+    """``lax.dot_general`` as broadcast products and unrolled sums (no dot op)."""
+    (lc, rc), (lb, rb) = dimension_numbers
+    lf = [d for d in range(lhs.ndim) if d not in lc and d not in lb]
+    rf = [d for d in range(rhs.ndim) if d not in rc and d not in rb]
+    a = jnp.transpose(lhs, (*lb, *lf, *lc))
+    b = jnp.transpose(rhs, (*rb, *rf, *rc))
+    nb, nlf, nrf = len(lb), len(lf), len(rf)
+    k = int(np.prod([lhs.shape[d] for d in lc])) if lc else 1
+    a = a.reshape(a.shape[: nb + nlf] + (k,))
+    b = b.reshape(b.shape[: nb + nrf] + (k,))
+    a = a.reshape(a.shape[: nb + nlf] + (1,) * nrf + (k,))
+    b = b.reshape(b.shape[:nb] + (1,) * nlf + b.shape[nb:])
+    if k <= 16:
+        out = a[..., 0] * b[..., 0]
+        for i in range(1, k):
+            out = out + a[..., i] * b[..., i]
+    else:
+        out = jnp.sum(a * b, axis=-1)
+    if preferred_element_type is not None:
+        out = out.astype(preferred_element_type)
+    return out
+
+
+_EXPENSIVE = frozenset({
+    "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh", "asinh",
+    "acosh", "atanh", "exp", "exp2", "log", "log1p", "expm1", "logistic", "sqrt", "rsqrt",
+    "cbrt", "pow", "div", "rem", "erf", "erfc", "erf_inv", "lgamma", "digamma",
+})
+_INLINE = frozenset({"pjit", "jit", "closed_call", "core_call"})
+
+
+class _Eqn:
+    """One equation of a flattened jaxpr: inputs and outputs as hashable keys or literals."""
+
+    __slots__ = ("eqn", "ins", "outs")
+
+    def __init__(self, eqn, ins, outs):
+        self.eqn, self.ins, self.outs = eqn, ins, outs
+
+
+def _signature(eqn, ins):
+    """A hashable identity of an equation for common-subexpression elimination (or None)."""
+    from jax.extend import core as jcore
+
+    params = []
+    for name, val in sorted(eqn.params.items()):
+        if isinstance(val, (jcore.Jaxpr, jcore.ClosedJaxpr)) or callable(val):
+            return None
+        params.append((name, repr(val)))
+    keys = tuple((repr(k.val), str(k.aval)) if isinstance(k, jcore.Literal) else k for k in ins)
+    return eqn.primitive.name, tuple(params), keys
+
+
+def _flatten(jaxpr, consts, scope=(), env=None, seen=None):
+    """Inline nested jit calls and merge repeated equations (CSE).
+
+    Variables become keys ``(scope, var)`` so that repeated inlinings stay apart. Returns
+    (equations, const bindings, keys of the outputs).
+    """
+    from jax.extend import core as jcore
+
+    env = dict(env or {})
+    seen = {} if seen is None else seen
+    counter = [0]
+
+    def key(v):
+        if isinstance(v, jcore.Literal):
+            return v
+        return env.get(v, (scope, v))
+
+    eqns: list[_Eqn] = []
+    binds = [((scope, v), c) for v, c in zip(jaxpr.constvars, consts, strict=True)]
+    for eqn in jaxpr.eqns:
+        ins = [key(v) for v in eqn.invars]
+        if eqn.primitive.name in _INLINE:
+            inner = eqn.params.get("jaxpr", eqn.params.get("call_jaxpr"))
+            inner_jaxpr = inner.jaxpr if hasattr(inner, "jaxpr") else inner
+            inner_consts = inner.consts if hasattr(inner, "consts") else ()
+            counter[0] += 1
+            sub_env = dict(zip(inner_jaxpr.invars, ins, strict=True))
+            sub_eqns, sub_binds, sub_outs = _flatten(
+                inner_jaxpr, inner_consts, (*scope, counter[0]), sub_env, seen)
+            eqns.extend(sub_eqns)
+            binds.extend(sub_binds)
+            env.update(zip(eqn.outvars, sub_outs, strict=True))
+            continue
+        sig = _signature(eqn, ins) if not eqn.effects else None
+        if sig is not None and sig in seen:
+            env.update(zip(eqn.outvars, seen[sig], strict=True))
+            continue
+        outs = [(scope, v) for v in eqn.outvars]
+        if sig is not None:
+            seen[sig] = outs
+        eqns.append(_Eqn(eqn, ins, outs))
+    return eqns, binds, [key(v) for v in jaxpr.outvars]
+
+
+def _bind(eqn, invals, dots_as_sums: bool):
+    if dots_as_sums and eqn.primitive.name == "dot_general":
+        return [_dot_as_sums(*invals, **eqn.params)]
+    bind = eqn.primitive.get_bind_params(eqn.params)
+    subfuns, params = ([], bind) if isinstance(bind, dict) else bind  # jax < 0.7: a pair
+    outs = eqn.primitive.bind(*subfuns, *invals, **params)
+    return list(outs) if eqn.primitive.multiple_results else [outs]
+
+
+class _Plan:
+    """A flattened jaxpr with the level of every expensive equation (see ``staged``)."""
+
+    def __init__(self, closed, stage: bool):
+        from jax.extend import core as jcore
+
+        self.Literal = jcore.Literal
+        self.eqns, self.const_binds, self.outvars = _flatten(closed.jaxpr, closed.consts)
+        self.invars = [((), v) for v in closed.jaxpr.invars]
+        self.producer = {k: i for i, e in enumerate(self.eqns) for k in e.outs}
+        level: dict = {}
+        self.levels: dict[int, list[int]] = {}
+        for i, e in enumerate(self.eqns):
+            lv = max((level.get(k, 0) for k in e.ins if not isinstance(k, jcore.Literal)),
+                     default=0)
+            prim = e.eqn.primitive
+            if stage and (prim.name == "optimization_barrier"
+                          or (prim.name in _EXPENSIVE and not prim.multiple_results)):
+                lv += 1
+                self.levels.setdefault(lv, []).append(i)
+            for k in e.outs:
+                level[k] = lv
+
+
+class _Row(NamedTuple):
+    """A value kept as a row of a stacked stage result: ``stacks[stack][row]``, or its real or
+    imaginary part (``part``) for a ``cis`` result. Read only where it is used (``_evaluate``)."""
+
+    stack: int
+    row: int
+    part: str | None = None
+
+
+def _read_row(ref: _Row, stacks: Sequence):
+    a = stacks[ref.stack][ref.row]
+    return jnp.real(a) if ref.part == "real" else jnp.imag(a) if ref.part == "imag" else a
+
+
+def _evaluate(plan: _Plan, known: dict, wanted, dots_as_sums: bool, stacks: Sequence = ()):
+    """Values of the ``wanted`` keys from ``known`` ones, evaluating producers on demand; a
+    known ``_Row`` is read from ``stacks`` when first used."""
+    memo = dict(known)
+
+    def read(k):
+        if isinstance(k, plan.Literal):
+            return k.val
+        if k in memo:
+            if isinstance(memo[k], _Row):
+                memo[k] = _read_row(memo[k], stacks)
+            return memo[k]
+        e = plan.eqns[plan.producer[k]]
+        outs = _bind(e.eqn, [read(a) for a in e.ins], dots_as_sums)
+        for ok, o in zip(e.outs, outs, strict=True):
+            memo[ok] = o
+        return memo[k]
+
+    return [read(k) for k in wanted]
+
+
+def stack_rows(rows: Sequence) -> tuple:
+    """Stack equal-shaped arrays in chunks of at most ``MAX_STACK``: a tuple of arrays.
+
+    XLA:CPU computes a concatenate of up to 8 expressions in one loop (one kernel) and splits a
+    longer one into one kernel per operand; chunking keeps one kernel per 8 rows.
+    """
+    rows = list(rows)
+    return tuple(jnp.stack(rows[i:i + MAX_STACK]) for i in range(0, len(rows), MAX_STACK))
+
+
+def _barrier_layout(plan: _Plan, group: list[int]) -> dict:
+    """Operand positions of a barrier group, by operand shape: {aval string: [flat index]}."""
+    classes: dict = {}
+    flat = [v for i in group for v in plan.eqns[i].eqn.invars]
+    for j, v in enumerate(flat):
+        classes.setdefault(str(v.aval), []).append(j)
+    return classes
+
+
+def _group_apply(plan: _Plan, group: list[int], invals: list[list], dots_as_sums: bool, probe):
+    """One group of a level inside the barrier, as stacked arrays (rows = results).
+
+    ``probe``: a runtime input of the step (never a constant) for ``_unpartitioned``.
+
+    Expensive primitives of one kind are applied once to stacked operands; the operands of
+    barriers are stacked by shape (``_barrier_layout``). The rows are read back inside the
+    stages that use them (``_Row``), where the read fuses into the consumers.
+    """
+    eqn0 = plan.eqns[group[0]].eqn
+    if eqn0.primitive.name == "optimization_barrier":
+        flat = [jnp.asarray(v) for vals in invals for v in vals]
+        return tuple(stack_rows([flat[j] for j in idx])
+                     for idx in _barrier_layout(plan, group).values())
+    if _is_sincos(eqn0):
+        firsts, _ = _sincos_rows(plan, group)
+        shape = eqn0.outvars[0].aval.shape
+        args = jnp.stack([jnp.broadcast_to(jnp.asarray(invals[r][0], jnp.float64), shape)
+                          for r in firsts])
+        return cis(args, finish=lambda z: _unpartitioned(z, probe))
+    shape = eqn0.outvars[0].aval.shape
+    dtype = eqn0.outvars[0].aval.dtype
+    stacked = [jnp.stack([jnp.broadcast_to(jnp.asarray(vals[i], dtype), shape)
+                          for vals in invals]) for i in range(len(eqn0.invars))]
+    return _unpartitioned(_bind(eqn0, stacked, dots_as_sums)[0], probe)
+
+
+def _unpartitioned(rows, probe):
+    """``rows`` (k, ...) written into a (k + 1, ...) buffer by a dynamic-update-slice; the
+    caller reads rows 0..k-1.
+
+    XLA:CPU splits an elementwise loop over two or more threads when its cost model finds
+    enough arithmetic per byte (the polynomials of ``_trig``, the model code fused into a
+    stacked transcendental). For one seed-step's (k, S) arrays that costs more than it saves:
+    measured on 2 cores, the UKF's fast path took 289 ns per seed-step (308 ns of CPU time)
+    with the write below and 302 ns (453 ns of CPU) without it.
+    XLA never splits a loop that may update a buffer in place, so the write below keeps
+    the stage on one thread. The row index is read from ``probe`` (an input of the step, not
+    ``rows``, so that the computation of ``rows`` fuses into the write, and never a constant):
+    0 for every value, NaN and infinities included, but not folded by XLA, which would
+    otherwise turn the write into a pad and split that.
+    """
+    p = jnp.ravel(probe)[0]
+    zero = (jnp.abs(p) < -1.0).astype(jnp.int32)  # False for every float, NaN included
+    buf = jnp.zeros((rows.shape[0] + 1, *rows.shape[1:]), rows.dtype)
+    return jax.lax.dynamic_update_slice(buf, rows, (zero,) + (jnp.int32(0),) * (rows.ndim - 1))
+
+
+def _is_sincos(e) -> bool:
+    """A float64 sin or cos at default accuracy: computed by ``trig.cis``."""
+    return (e.primitive.name in ("sin", "cos") and e.params.get("accuracy") is None
+            and e.outvars[0].aval.dtype == jnp.float64)
+
+
+def _sincos_rows(plan: _Plan, group: list[int]) -> tuple[list[int], list[int]]:
+    """For a sin/cos group: the positions in ``group`` of its distinct arguments, and for each
+    equation its row: k for a sin (the imaginary part of row k of ``cis`` of the stacked
+    distinct arguments), n + k for a cos (the real part of row k), n distinct arguments."""
+    firsts: list[int] = []
+    slot: dict = {}
+    rows = []
+    for r, i in enumerate(group):
+        arg = plan.eqns[i].ins[0]
+        key = ("literal", r) if isinstance(arg, plan.Literal) else arg
+        if key not in slot:
+            slot[key] = len(firsts)
+            firsts.append(r)
+        rows.append(slot[key])
+    n = len(firsts)
+    return firsts, [k if plan.eqns[i].eqn.primitive.name == "sin" else n + k
+                    for k, i in zip(rows, group, strict=True)]
+
+
+def _group_key(e):
+    if e.primitive.name == "optimization_barrier":
+        return ("optimization_barrier",)
+    if _is_sincos(e):  # sin and cos of one argument share a reduction and both kernels
+        return ("sincos", str(e.outvars[0].aval))
+    return (e.primitive.name, repr(sorted(e.params.items())), str(e.outvars[0].aval),
+            tuple(str(getattr(v, "aval", None)) for v in e.invars))
+
+
+def _run_plan(plan: _Plan, args, dots_as_sums: bool):
+    """Evaluate the plan level by level, each level inside one ``materialize``.
+
+    A level's results stay stacked (``stacks``) and are passed whole to the later levels, which
+    read their rows inside their own ``materialize`` (``_Row``), where the read fuses into the
+    consumer. Rows sliced out between the levels would be ~100 small copies per step, which
+    XLA:CPU's executor runs as independent tasks, spread over threads at a cost larger than
+    the copies themselves.
+    """
+    consts = {k: v for k, v in plan.const_binds if is_concrete(v)}
+    known = {k: v for k, v in plan.const_binds if k not in consts}
+    known.update(zip(plan.invars, args, strict=True))
+    stacks: list = []
+    for lv in sorted(plan.levels):
+        groups: dict = {}
+        for i in plan.levels[lv]:
+            groups.setdefault(_group_key(plan.eqns[i].eqn), []).append(i)
+        kkeys = [k for k, v in known.items() if not isinstance(v, _Row)]
+        rows = {k: v for k, v in known.items() if isinstance(v, _Row)}
+
+        def level_fn(vals, stacks_in, groups=groups, kkeys=kkeys, rows=rows):
+            # concrete constants stay concrete (closed over, not passed through the barrier)
+            env = {**consts, **rows, **dict(zip(kkeys, vals, strict=True))}
+            probe = env[plan.invars[0]]  # the step's first input, as this stage receives it
+            return [_group_apply(plan, group,
+                                 [_evaluate(plan, env, plan.eqns[i].ins, dots_as_sums, stacks_in)
+                                  for i in group], dots_as_sums, probe)
+                    for group in groups.values()]
+
+        outs = materialize(level_fn, [known[k] for k in kkeys], list(stacks), probe=args[0])
+        for group, res in zip(groups.values(), outs, strict=True):
+            eqn0 = plan.eqns[group[0]].eqn
+            if eqn0.primitive.name == "optimization_barrier":
+                keys = [k for i in group for k in plan.eqns[i].outs]
+                for idx, chunks in zip(_barrier_layout(plan, group).values(), res, strict=True):
+                    refs = []
+                    for chunk in chunks:
+                        refs += [_Row(len(stacks), r) for r in range(chunk.shape[0])]
+                        stacks.append(chunk)
+                    known.update(zip([keys[j] for j in idx], refs, strict=True))
+            elif _is_sincos(eqn0):
+                firsts, where = _sincos_rows(plan, group)
+                n = len(firsts)
+                known.update((plan.eqns[i].outs[0],
+                              _Row(len(stacks), row, "imag") if row < n
+                              else _Row(len(stacks), row - n, "real"))
+                             for row, i in zip(where, group, strict=True))
+                stacks.append(res)
+            else:
+                known.update((plan.eqns[i].outs[0], _Row(len(stacks), r))
+                             for r, i in enumerate(group))
+                stacks.append(res)
+    return _evaluate(plan, {**consts, **known}, plan.outvars, dots_as_sums, stacks)
+
+
+def staged(fun: Callable, *example_args, dots_as_sums: bool = True, stage: bool = True):
+    """``fun`` re-evaluated from its jaxpr with a fusion plan suited to XLA on CPU.
+
+    XLA:CPU fuses every producer into each of its consumers and so recomputes a ``sin`` (or a
+    division) once per consumer, and once per element of a broadcast (``jacfwd`` broadcasts the
+    primal values over the tangent directions): in a Jacobian of the arm a handful of
+    transcendentals turned into dozens per seed. Here the jaxpr of ``fun`` (traced at
+    ``example_args``, nested jits inlined) is evaluated level by level: all expensive
+    elementwise operations (transcendentals, divisions, square roots) whose inputs are ready are
+    computed together inside one ``materialize`` (those of one kind stacked into one operation),
+    so each is computed once per seed; the cheap operations between them are left to XLA to fuse.
+    Float64 sin and cos of a level are computed together by ``trig.cis`` (1-2 ulp from libm).
+    With ``dots_as_sums`` every ``dot_general`` becomes broadcast products and unrolled sums
+    (``without_dots``). The values are the same operations in the same order: identical up to
+    the order of additions in the rewritten dots and the last ulp or two of sin and cos.
+    """
+    closed = jax.make_jaxpr(fun)(*example_args)
+    out_tree = jax.tree_util.tree_structure(jax.eval_shape(fun, *example_args))
+    plan = _Plan(closed, stage)
+
+    def wrapped(*args):
+        flat = jax.tree_util.tree_leaves(args)
+        outs = _run_plan(plan, flat, dots_as_sums)
+        return jax.tree_util.tree_unflatten(out_tree, outs)
+
+    return wrapped
+
+
+def materialize(fn: Callable, *args, probe=None):
+    """``fn(*args)``, computed once and stored: a fusion barrier that XLA on CPU keeps.
+
+    XLA:CPU fuses a producer into every consumer, recomputing it per consumer (and per element
+    of a broadcast), and removes ``lax.optimization_barrier`` before fusing. A ``lax.cond``
+    whose two branches are both ``fn`` is kept, and its results are materialized buffers, so
+    consumers read them instead of recomputing ``fn``. The predicate is read from the data
+    (``a == a`` on one element of ``probe``, default the first leaf of ``args``: pass a runtime
+    value, not a constant, or XLA folds the predicate and drops the barrier); either branch gives
+    the same result, so the value never depends on it.
+    """
+    if probe is None:
+        probe = jax.tree_util.tree_leaves(args)[0]
+    probe = jnp.ravel(probe)[0]
+    return jax.lax.cond(probe == probe, fn, fn, *args)
