@@ -1,5 +1,5 @@
 """The EKFs: a linear Kalman filter on a linear system, autodiff Jacobians, covariance over 15000
-steps, seeds-last vs plain (per seed and vmap), the paper scenario, and bad input."""
+steps, the paper scenario, and bad input (seeds-last vs plain: test_seeds_last_of.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +11,7 @@ from jaxobs import JaxobsError
 from jaxobs.estimators import ekf as E
 from jaxobs.estimators._batching import entrywise as EW
 from jaxobs.estimators._batching.run import run_seeds_last
-from jaxobs.estimators.base import Observation, run, run_batched
+from jaxobs.estimators.base import Observation, run
 from jaxobs.metrics import error_summary
 from jaxobs.simulate import paper_scenario, simulate
 from jaxobs.systems.base import ControlAffineSystem
@@ -138,34 +138,6 @@ def test_paper_scenario_15000_steps_covariance_and_errors():
     paper = np.array([0.0307, 0.0311, 0.0361, 0.0378])  # Table 2, EKF, 5 <= t <= 15
     assert s["diverged"] == 0
     assert np.all(med > paper / 2) and np.all(med < paper * 2), med
-
-
-@pytest.mark.parametrize("form", ["ekf", "ekf-cd"])
-def test_seeds_last_equals_per_seed_and_vmap(form):
-    sc = paper_scenario(t_final=0.4)
-    tr = simulate(sc, 5)
-    cfg = E.config_for(sc, solver="heun")._replace(use_input=True)
-    plain = (E.ekf if form == "ekf" else E.ekf_cd)(sc.system, cfg)
-    fast = (E.ekf_seeds_last if form == "ekf" else E.ekf_cd_seeds_last)(sc.system, cfg)
-    got = run_seeds_last(fast, tr.y, tr.t, diagnostics=True)  # no input: the term is dropped
-    vm = run_batched(plain, tr.y, tr.t, tr.u)  # u = 0: the term is computed, and is zero
-    np.testing.assert_allclose(got.x_hat, vm.x_hat, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(got.diagnostics["innovation"], vm.diagnostics["innovation"],
-                               rtol=0, atol=1e-10)
-    np.testing.assert_allclose(got.diagnostics["nis"], vm.diagnostics["nis"], rtol=1e-9)
-    one = run(plain, tr.y[3], tr.t, tr.u)
-    np.testing.assert_allclose(got.x_hat[3], one.x_hat, rtol=0, atol=1e-10)
-    if form == "ekf-cd":
-        return
-    # a seed's numbers do not depend on the rest of the batch
-    sub = run_seeds_last(fast, tr.y[2:4], tr.t)
-    np.testing.assert_allclose(sub.x_hat, got.x_hat[2:4], rtol=0, atol=1e-13)
-    # with an input, the input term is used by both paths
-    u = 0.5 * np.ones_like(np.asarray(tr.u))
-    fast_u = run_seeds_last(fast, tr.y, tr.t, u)
-    np.testing.assert_allclose(fast_u.x_hat, run_batched(plain, tr.y, tr.t, u).x_hat, rtol=0,
-                               atol=1e-10)
-    assert np.max(np.abs(np.asarray(fast_u.x_hat - got.x_hat))) > 1e-6
 
 
 def test_noise_statistics_follow_the_convention():

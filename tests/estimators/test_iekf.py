@@ -107,23 +107,6 @@ def test_covariance_stays_positive_definite_over_15000_steps(paper):
     assert_covariances_stay_positive_definite(iekf(sc.system, cfg, 2), tr.t, tr.y[0], tr.u)
 
 
-def test_seeds_last_equals_plain_vmap_nonlinear_measurement():
-    sc = paper_scenario(t_final=1.0)
-    tr = simulate(sc, 5)
-    cfg = config_for(sc)
-    y = noisy_tip(tr)
-    x0 = np.array([0.9, 1.1, 0.0, 0.0])
-    plain = run_batched(iekf(sc.system, cfg, 3, measurement=end_effector), y, tr.t, tr.u, x0)
-    fast = run_seeds_last(iekf_seeds_last(sc.system, cfg, 3, measurement=end_effector), y,
-                          tr.t, None, x0, diagnostics=True)
-    np.testing.assert_allclose(fast.x_hat, plain.x_hat, rtol=0, atol=1e-10)
-    for key in ("innovation", "nis", "gn_step"):
-        np.testing.assert_allclose(fast.diagnostics[key], plain.diagnostics[key],
-                                   rtol=1e-8, atol=1e-10)
-    one = run(iekf(sc.system, cfg, 3, measurement=end_effector), y[2], tr.t, tr.u, x0)
-    np.testing.assert_allclose(fast.x_hat[2], one.x_hat, rtol=0, atol=1e-10)
-
-
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])
 def test_bad_iterations_are_named(bad):
     sc = paper_scenario(t_final=0.01)

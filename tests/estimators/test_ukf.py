@@ -1,4 +1,4 @@
-"""The UKF: Kalman filter on a linear system, seeds-last vs plain vmap, paper scenario vs EKF."""
+"""The UKF: Kalman filter on a linear system, paper scenario vs EKF (seeds-last: test_seeds_last_of)."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import pytest
 
 from jaxobs import JaxobsError
 from jaxobs.estimators._batching.run import run_seeds_last
-from jaxobs.estimators.base import Observation, run, run_batched
+from jaxobs.estimators.base import Observation, run
 from jaxobs.estimators.ekf import config_for, ekf_config, ekf_seeds_last
 from jaxobs.estimators.ukf import (
     UKFParams,
@@ -119,35 +119,6 @@ def test_ukf_equals_kalman_filter_on_linear_system(params):
     np.testing.assert_allclose(plain.x_hat, ref, rtol=0, atol=1e-10)
     fast = run_seeds_last(ukf_seeds_last(sysm, cfg, params), y[None], t, u, x0)
     np.testing.assert_allclose(fast.x_hat[0], ref, rtol=0, atol=1e-10)
-
-
-# ---------------------------------------------------------------------------------------------
-# seeds-last layout vs plain vmap
-
-
-@pytest.fixture(scope="module")
-def short_run():
-    sc = paper_scenario(t_final=1.0)
-    return sc, simulate(sc, 5)
-
-
-@pytest.mark.parametrize("nonlinear", [False, True], ids=["linear-h", "nonlinear-h"])
-def test_seeds_last_equals_plain_vmap(short_run, nonlinear):
-    sc, tr = short_run
-    cfg = config_for(sc)
-    h = end_effector if nonlinear else None
-    y = noisy_tip(tr) if nonlinear else tr.y
-    x0 = np.array([0.2, -0.1, 0.0, 0.3])
-    plain = run_batched(ukf(sc.system, cfg, measurement=h), y, tr.t, tr.u, x0)
-    fast = run_seeds_last(ukf_seeds_last(sc.system, cfg, measurement=h), y, tr.t, None, x0,
-                          diagnostics=True)
-    assert fast.x_hat.shape == (5, tr.t.shape[0], 4)
-    np.testing.assert_allclose(fast.x_hat, plain.x_hat, rtol=0, atol=1e-10)
-    for key in ("innovation", "nis"):
-        np.testing.assert_allclose(fast.diagnostics[key], plain.diagnostics[key],
-                                   rtol=1e-9, atol=1e-10)
-    one = run(ukf(sc.system, cfg, measurement=h), y[3], tr.t, tr.u, x0)  # batched == per seed
-    np.testing.assert_allclose(fast.x_hat[3], one.x_hat, rtol=0, atol=1e-10)
 
 
 # ---------------------------------------------------------------------------------------------
