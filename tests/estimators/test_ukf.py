@@ -1,4 +1,4 @@
-"""The UKF: Kalman filter on a linear system, paper scenario vs EKF (seeds-last: test_seeds_last_of)."""
+"""The UKF: linear-system Kalman filter, paper scenario vs EKF (fast path: test_seeds_last_of)."""
 
 import jax
 import jax.numpy as jnp
