@@ -55,7 +55,13 @@ import numpy as np
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_positive
 from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator, StepOutput
-from jaxobs.estimators.integrate import SOLVERS, propagate, tableau_for, transition
+from jaxobs.estimators.integrate import (
+    SOLVERS,
+    check_positive_int,
+    propagate,
+    tableau_for,
+    transition,
+)
 from jaxobs.estimators.linalg import joseph_update, stage, symmetric
 
 
@@ -90,8 +96,7 @@ def ekf_config(system, dt: float, Q, R, P0=None, *, solver: str = "tsit5", subst
     n, p = system.n_states, system.n_outputs
     check_positive("dt", dt)
     check_choice("solver", solver, tuple(SOLVERS))
-    if int(substeps) != substeps or substeps < 1:
-        raise JaxobsError(f"substeps: expected a positive integer, got {substeps!r}")
+    substeps = check_positive_int("substeps", substeps)
 
     def mat(name, value, size, semidefinite):
         m = np.asarray(value, dtype=float)

@@ -32,15 +32,16 @@ from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator
 from jaxobs.estimators.ekf import EKFConfig, euler_predict, kalman_filter
 from jaxobs.estimators.ekf import _diagnostics as _ekf_diagnostics
+from jaxobs.estimators.integrate import check_positive_int
 from jaxobs.estimators.linalg import joseph_update, stage
 from jaxobs.estimators.ukf import check_measurement
 
 
 def check_iterations(iterations) -> int:
-    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) \
-            or iterations < 1:
-        raise JaxobsError(f"iterations: expected an integer >= 1, got {iterations!r}")
-    return int(iterations)
+    """The number of Gauss-Newton iterations, an integer >= 1 (``JaxobsError`` otherwise)."""
+    if not isinstance(iterations, (int, np.integer)):
+        raise JaxobsError(f"iterations: expected a positive integer, got {iterations!r}")
+    return check_positive_int("iterations", iterations)
 
 
 def _diagnostics(r, nis, gn_step):
