@@ -39,7 +39,7 @@ fixed-step solver (``EKFConfig.solver``, ``substeps`` steps per sample interval;
 
 Each form is one per-seed ``Estimator`` (``base.run`` / ``base.run_batched``); its seeds-last
 layout (``ekf_seeds_last``, ``ekf_cd_seeds_last``; run with ``run_seeds_last``), the fast Monte
-Carlo path, is derived from that step (``run.seeds_last_of``): the same numbers to
+Carlo path, is derived from that step (``_batching.run.seeds_last_of``): the same numbers to
 round-off.
 """
 
@@ -241,8 +241,8 @@ def ekf_cd(system, config: EKFConfig) -> Estimator:
 
 
 def ekf_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
-    """``ekf`` in the seeds-last layout (run with ``run.run_seeds_last``), derived from
-    its per-seed step (``run.seeds_last_of``)."""
+    """``ekf`` in the seeds-last layout (run with ``_batching.run.run_seeds_last``), derived from
+    its per-seed step (``_batching.run.seeds_last_of``)."""
     return seeds_last_of(ekf(system, config))
 
 

@@ -16,7 +16,7 @@ is y itself at every iterate, so every iteration count gives the EKF; the iterat
 estimate for a nonlinear ``measurement`` h.
 
 ``iekf`` is the plain ``Estimator``; ``iekf_seeds_last`` its seeds-last layout for Monte Carlo,
-derived from the same step (``run.seeds_last_of``).
+derived from the same step (``_batching.run.seeds_last_of``).
 """
 
 from __future__ import annotations
@@ -86,6 +86,6 @@ def iekf(system, config: EKFConfig, iterations: int = 2, *,
 
 def iekf_seeds_last(system, config: EKFConfig, iterations: int = 2, *,
                     measurement: Callable | None = None) -> SeedsLastEstimator:
-    """``iekf`` in the seeds-last layout (run with ``run.run_seeds_last``), derived from
-    its per-seed step (``run.seeds_last_of``)."""
+    """``iekf`` in the seeds-last layout (run with ``_batching.run.run_seeds_last``), derived from
+    its per-seed step (``_batching.run.seeds_last_of``)."""
     return seeds_last_of(iekf(system, config, iterations, measurement=measurement))

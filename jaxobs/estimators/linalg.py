@@ -1,7 +1,7 @@
 """The small fixed-size matrix algebra of the filters, per seed, written once.
 
 Each function takes one seed's arrays (x (n,), P (n, n), ...). The seeds-last fast path is
-derived from the same code (``run.seeds_last_of``: the step's jaxpr evaluated entry by
+derived from the same code (``_batching.run.seeds_last_of``: the step's jaxpr evaluated entry by
 entry), so these are written for that evaluation too:
 
 - ``symmetric(P)``: the upper triangle mirrored. Per seed it is a symmetrization; entry by

@@ -38,7 +38,7 @@ is 0.9993 (design as printed) and 0.9991 (gain bound 100) at dt = 1 ms and 0.997
 ~1e3 at parts of the box, converge on the paper's trajectory at 1 ms and diverge at 5 ms.
 
 ``nlpv_observer`` is the per-seed ``Estimator``; ``nlpv_observer_seeds_last`` its seeds-last
-layout for Monte Carlo, derived from the same step (``run.seeds_last_of``: the model
+layout for Monte Carlo, derived from the same step (``_batching.run.seeds_last_of``: the model
 A(theta) x + G(theta) f(x) evaluated entry by entry, the design's constant matrices folded).
 """
 
@@ -200,6 +200,6 @@ def nlpv_observer(embedding, design: Design, config: NLPVConfig, *,
 
 def nlpv_observer_seeds_last(embedding, design: Design, config: NLPVConfig, *,
                              use_input: bool = True) -> SeedsLastEstimator:
-    """``nlpv_observer`` in the seeds-last layout (run with ``run.run_seeds_last``),
-    derived from its per-seed step (``run.seeds_last_of``)."""
+    """``nlpv_observer`` in the seeds-last layout (run with ``_batching.run.run_seeds_last``),
+    derived from its per-seed step (``_batching.run.seeds_last_of``)."""
     return seeds_last_of(nlpv_observer(embedding, design, config, use_input=use_input))

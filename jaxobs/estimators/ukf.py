@@ -14,7 +14,7 @@ prediction (x_{k|k-1}, P_{k|k-1}), updates with y_k (sigma points of the predict
 estimate through F, + Q dt). h is the system's output C x unless ``measurement`` is given.
 
 ``ukf`` is the per-seed ``Estimator`` (``base.run`` / ``base.run_batched``); ``ukf_seeds_last``
-its seeds-last layout for Monte Carlo, derived from the same step (``run.seeds_last_of``).
+its seeds-last layout for Monte Carlo, derived from the same step (``_batching.run.seeds_last_of``).
 With the linear output C x the unscented transform of h is exact, so the update is the
 (Joseph-form) Kalman update of the EKF (``linalg.joseph_update``); a nonlinear ``measurement``
 runs the sigma points through h.
@@ -92,7 +92,7 @@ def transition(system, config: EKFConfig) -> Callable:
 
 
 # ---------------------------------------------------------------------------------------------
-# the filter (one seed; batched by vmap, or seeds last by ``run.seeds_last_of``)
+# the filter (one seed; batched by vmap, or seeds last by ``_batching.run.seeds_last_of``)
 
 
 def sigma_offsets(P, spread: float):
@@ -158,6 +158,6 @@ def ukf(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
 
 def ukf_seeds_last(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
                    measurement: Callable | None = None) -> SeedsLastEstimator:
-    """``ukf`` in the seeds-last layout (run with ``run.run_seeds_last``), derived from
-    its per-seed step (``run.seeds_last_of``)."""
+    """``ukf`` in the seeds-last layout (run with ``_batching.run.run_seeds_last``), derived from
+    its per-seed step (``_batching.run.seeds_last_of``)."""
     return seeds_last_of(ukf(system, config, params, measurement=measurement))

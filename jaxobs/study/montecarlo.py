@@ -10,7 +10,7 @@ estimator once and returns a ``Prepared``: ``run(y)`` maps measurements y (S, N+
 grid, or a coarser one), and ``extra`` records its settings. ``register_estimator`` adds one
 (the lead adds "mhe", "ukf", "iekf" this way) without touching the rest of the study.
 
-The built-in entries run the seeds-last fast path (``run.run_seeds_last``); every chunk is
+The built-in entries run the seeds-last fast path (``_batching.run.run_seeds_last``); every chunk is
 padded to the same size so one compilation serves all, and each seed's numbers do not depend on
 the chunking. Divergence (a seed whose estimate holds NaN or inf) is counted by
 ``metrics.error_summary`` and reported, never averaged in.
