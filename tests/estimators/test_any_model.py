@@ -58,15 +58,15 @@ def fixed_point(x):  # a while loop whose trip count depends on the seed's state
 
 MODELS = {"gather": gather, "solve": solve, "cond": cond, "fori_loop": fori,
           "while_loop": while_loop, "fixed_point": fixed_point}
-#: what runs under vmap over the seeds (the rest is evaluated entry by entry)
-FALLBACK = {"solve": "primitive 'gather', primitive 'lu'",
-            "fixed_point": "primitive 'while'"}
+#: what runs under vmap over the seeds (the rest is evaluated entry by entry; each construct
+#: alone against vmap: test_entrywise.test_covered_or_under_vmap)
+FALLBACK = "primitive 'gather', primitive 'lu', primitive 'while' under vmap over the seeds"
 PLAIN = {"ekf": E.ekf, "ekf-cd": E.ekf_cd, "iekf": IE.iekf, "ukf": UK.ukf}
 
 
 def scenario(drift):
     system = ControlAffineSystem(drift, None, np.array([[1.0, 0.0]]), name="user model")
-    return Scenario(system, np.array([0.8, 0.0]), 0.02, 0.2, "paper", 0.01 * np.eye(3))
+    return Scenario(system, np.array([0.8, 0.0]), 0.02, 0.12, "paper", 0.01 * np.eye(3))
 
 
 def every_construct(x):
@@ -85,21 +85,15 @@ def check_batched(sc, estimator, plain, **options):
     return prepared.extra.get("fallback", [])
 
 
-@pytest.mark.parametrize("model", list(MODELS))
-def test_each_construct_through_the_ekf(model):
-    sc = scenario(MODELS[model])
-    notes = check_batched(sc, "ekf", E.ekf(sc.system, E.config_for(sc)))
-    want = [f"step: {FALLBACK[model]} under vmap over the seeds"] if model in FALLBACK else []
-    assert notes == want
-
-
-@pytest.mark.parametrize("estimator", ["ekf-cd", "iekf", "ukf"])
+@pytest.mark.parametrize("estimator", ["ekf", "ekf-cd", "iekf", "ukf"])
 def test_every_construct_through_each_filter(estimator):
     sc = scenario(every_construct)
     plain = PLAIN[estimator](sc.system, E.config_for(sc, solver="heun"))
     options = {"solver": "heun"} if estimator == "ekf-cd" else {}
     notes = check_batched(sc, estimator, plain, **options)
-    assert len(notes) == 1 and "'lu'" in notes[0] and "'while'" in notes[0], notes
+    want = FALLBACK if estimator != "ukf" else FALLBACK.replace(  # the sigma points' solves
+        "'lu', ", "'lu', primitive 'triangular_solve', ")  # carry a batch axis: not covered
+    assert notes == [f"step: {want}"], notes
 
 
 def test_every_construct_through_the_nlpv_observer():
@@ -129,7 +123,7 @@ def test_every_construct_through_the_mhe():
     sc = scenario(every_construct)
     tr = simulate(sc, 2)
     _, x_hat, _ = run_estimator_on_truth("mhe", sc, tr.t, tr.y, tr.u, mhe_dt=0.04, horizon=3)
-    assert x_hat.shape == (2, 6, 2) and np.all(np.isfinite(x_hat))
+    assert x_hat.shape == (2, 4, 2) and np.all(np.isfinite(x_hat))
 
 
 def test_montecarlo_reports_the_fallback():

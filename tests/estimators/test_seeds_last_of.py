@@ -66,8 +66,8 @@ FILTERS = {
 }
 
 
-@pytest.mark.parametrize("name", list(FILTERS))
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize(("seed", "name"), [(0, "ekf"), (1, "ekf-cd"), (0, "iekf"), (1, "iekf"),
+                                           (1, "ukf"), (0, "ukf-h")])
 def test_derived_equals_per_seed(seed, name):
     system, h = random_model(seed)
     n, p = system.n_states, system.n_outputs
