@@ -13,7 +13,7 @@ options ``x0_hat`` (n,) (the start of every seed's estimate, default zero) and, 
 ``register_estimator`` adds one (the lead adds "mhe", "ukf", "iekf" this way) without touching
 the rest of the study.
 
-The built-in entries run the seeds-last fast path (``_batch_run.run_seeds_last``); every chunk is
+The built-in entries run the seeds-last fast path (``_batching.run.run_seeds_last``); every chunk is
 padded to the same size so one compilation serves all, and each seed's numbers do not depend on
 the chunking. Divergence (a seed whose estimate holds NaN or inf) is counted by
 ``metrics.error_summary`` and reported, never averaged in.
@@ -80,9 +80,10 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None):
     ``x0_hat`` (n,): the estimate's start, the same for every seed (default zero).
 
     ``run(y)`` takes up to ``chunk`` seeds, pads the batch with copies of its last seed (dropped
-    again) and returns x_hat (S, N+1, n) as numpy.
+    again) and returns x_hat (S, N+1, n) as numpy. ``fallback_extra(est)`` is what to record
+    of the parts that run under ``vmap``.
     """
-    from jaxobs.estimators._batch_run import run_seeds_last
+    from jaxobs.estimators._batching.run import run_seeds_last
 
     t = jnp.asarray(t)
     u_arg = None if u is None else jnp.asarray(u)
@@ -110,6 +111,11 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None):
         return np.asarray(jax.block_until_ready(compiled(y, t, u_arg)))[:k]
 
     return run, seconds
+
+
+def fallback_extra(est) -> dict:
+    """{"fallback": [one line per part of the step run under vmap]}, or {} (``est.notes``)."""
+    return {"fallback": list(est.notes)} if getattr(est, "notes", ()) else {}
 
 
 # ------------------------------------------------------------------------------- built-ins
@@ -151,7 +157,7 @@ def _ekf_prepare(form: str):
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist(),
                             **({"solver": cfg.solver, "substeps": cfg.substeps}
                                if form == "ekf-cd" else {})},
-                 "compile_seconds": comp}
+                 "compile_seconds": comp, **fallback_extra(est)}
         return Prepared(lambda y: (t, run(y)), extra)
 
     return prepare
@@ -191,7 +197,7 @@ def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUN
                           "theta": ("theta(y) clipped into the design's box" if clip is not None
                                     else "theta(y)" if embedding is None else "given embedding"),
                           "injection": "backward Euler"},
-             "design": record, "compile_seconds": comp}
+             "design": record, "compile_seconds": comp, **fallback_extra(est)}
     return Prepared(lambda y: (t, run(y)), extra)
 
 
@@ -372,7 +378,7 @@ def _filter_prepare(form: str):
                                     scenario.system.n_outputs, x0_hat)
         extra = {"filter": {**settings, "Q_per_step": (cfg.Q * cfg.dt).tolist(),
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist()},
-                 "compile_seconds": comp}
+                 "compile_seconds": comp, **fallback_extra(est)}
         return Prepared(lambda y: (t, run(y)), extra)
 
     return prepare

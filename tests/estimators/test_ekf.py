@@ -1,5 +1,5 @@
 """The EKFs: a linear Kalman filter on a linear system, autodiff Jacobians, covariance over 15000
-steps, seeds-last vs plain (per seed and vmap), the paper scenario, and bad input."""
+steps, the paper scenario, and bad input (seeds-last vs plain: test_seeds_last_of.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -8,10 +8,10 @@ import pytest
 import scipy.linalg
 
 from jaxobs import JaxobsError
-from jaxobs.estimators import _batch as B
 from jaxobs.estimators import ekf as E
-from jaxobs.estimators._batch_run import run_seeds_last
-from jaxobs.estimators.base import Observation, run, run_batched
+from jaxobs.estimators._batching import entrywise as EW
+from jaxobs.estimators._batching.run import run_seeds_last
+from jaxobs.estimators.base import Observation, run
 from jaxobs.metrics import error_summary
 from jaxobs.simulate import paper_scenario, simulate
 from jaxobs.systems.base import ControlAffineSystem
@@ -74,33 +74,28 @@ def test_continuous_discrete_ekf_on_a_linear_system_is_the_exact_discretization(
     np.testing.assert_allclose(run(E.ekf_cd(sys, cfg), y[0], t).x_hat, kf, atol=1e-10)
 
 
-def test_autodiff_jacobian_matches_finite_differences():
+def test_entrywise_jacobian_matches_finite_differences():
+    """The Jacobian of the arm's transition as the fast path computes it (entry by entry)."""
     sys = paper_scenario().system
     dt = 1e-3
 
-    @jax.jit
     def transition(x, u):
         return x + dt * sys.vector_field(x, u)
 
     rng = np.random.default_rng(4)
     X = rng.uniform(-2, 2, size=(4, 6))  # (n, S): six states, seeds last
     u = jnp.asarray([0.3, -0.7])
-    fx, J = B.value_and_jacobian(transition, jnp.asarray(X), u)
+    fx, J = EW.value_and_jacobian_fn(transition, 4, u)(tuple(jnp.asarray(X)), u)
+    assert J[0] == (1.0, 0.0, dt, 0.0)  # kinematic rows: constants, nothing computed
+    J = np.stack([np.stack([np.broadcast_to(e, (6,)) for e in row]) for row in J])
     h = 1e-6
     for s in range(X.shape[1]):
         fd = np.stack([(np.asarray(transition(jnp.asarray(X[:, s] + h * e), u))
                         - np.asarray(transition(jnp.asarray(X[:, s] - h * e), u))) / (2 * h)
                        for e in np.eye(4)], axis=1)
-        np.testing.assert_allclose(np.asarray(J[:, :, s]), fd, rtol=1e-7, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(fx[:, s]), transition(jnp.asarray(X[:, s]), u),
-                                   rtol=0, atol=1e-15)
-    # the rows kept by the structure give the same entries
-    structure = B.jacobian_structure(lambda x: transition(x, u), 4)
-    rows = B.varying_rows(structure)
-    assert rows == (2, 3)
-    _, Jr = B.value_and_jacobian(transition, jnp.asarray(X), u, rows=rows)
-    full = B.to_array(B.jacobian_entries(Jr, structure, rows), X.shape[1])
-    np.testing.assert_allclose(np.asarray(full), np.asarray(J), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(J[:, :, s], fd, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(np.asarray([f[s] for f in fx]),
+                                   transition(jnp.asarray(X[:, s]), u), rtol=0, atol=1e-15)
 
 
 def _scan_states(est_step, state0, y, u, t):
@@ -112,8 +107,8 @@ def _scan_states(est_step, state0, y, u, t):
 
 
 def test_paper_scenario_15000_steps_covariance_and_errors():
-    """P stays symmetric positive definite over 15000 steps (plain: symmetrized Joseph form;
-    seeds last: only the upper triangle is stored), the fast path follows the plain one, and the
+    """P stays symmetric positive definite over 15000 steps (the upper triangle mirrored, in the
+    plain and the derived fast path), the fast path follows the plain one, and the
     errors over 5..15 s are of the order of the paper's EKF row."""
     sc = paper_scenario()
     tr = simulate(sc, 16)
@@ -129,12 +124,12 @@ def test_paper_scenario_15000_steps_covariance_and_errors():
 
     def fast_scan(y):
         state0 = fast.init(jnp.zeros(4), y.shape[0])
-        xs, packed = _scan_states(fast.step, state0, jnp.moveaxis(y, 0, -1), None, tr.t)
-        return jnp.moveaxis(xs, -1, 0), jnp.concatenate(list(packed), axis=1)  # (N+1, 10, S)
+        xs, Ps = _scan_states(fast.step, state0, jnp.moveaxis(y, 0, -1), None, tr.t)
+        return jnp.moveaxis(xs, -1, 0), Ps  # Ps (N+1, 4, 4, S)
 
-    x_hat, packed = jax.jit(fast_scan)(tr.y)
-    full = np.asarray(B.sym_unpack_array(jnp.moveaxis(packed, 1, 0)))  # (4, 4, N+1, S)
-    full = np.moveaxis(full, (0, 1), (2, 3))  # (N+1, S, 4, 4)
+    x_hat, Ps = jax.jit(fast_scan)(tr.y)
+    full = np.moveaxis(np.asarray(Ps), -1, 1)  # (N+1, S, 4, 4)
+    assert np.max(np.abs(full - np.swapaxes(full, 2, 3))) == 0.0
     assert np.linalg.eigvalsh(full.reshape(-1, 4, 4)).min() > 0
     np.testing.assert_allclose(full[:, 0], P0, rtol=1e-9, atol=1e-14)
     np.testing.assert_allclose(x_hat[0], x0, rtol=0, atol=1e-10)
@@ -143,34 +138,6 @@ def test_paper_scenario_15000_steps_covariance_and_errors():
     paper = np.array([0.0307, 0.0311, 0.0361, 0.0378])  # Table 2, EKF, 5 <= t <= 15
     assert s["diverged"] == 0
     assert np.all(med > paper / 2) and np.all(med < paper * 2), med
-
-
-@pytest.mark.parametrize("form", ["ekf", "ekf-cd"])
-def test_seeds_last_equals_per_seed_and_vmap(form):
-    sc = paper_scenario(t_final=0.4)
-    tr = simulate(sc, 5)
-    cfg = E.config_for(sc, solver="heun")._replace(use_input=True)
-    plain = (E.ekf if form == "ekf" else E.ekf_cd)(sc.system, cfg)
-    fast = (E.ekf_seeds_last if form == "ekf" else E.ekf_cd_seeds_last)(sc.system, cfg)
-    got = run_seeds_last(fast, tr.y, tr.t, diagnostics=True)  # no input: the term is dropped
-    vm = run_batched(plain, tr.y, tr.t, tr.u)  # u = 0: the term is computed, and is zero
-    np.testing.assert_allclose(got.x_hat, vm.x_hat, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(got.diagnostics["innovation"], vm.diagnostics["innovation"],
-                               rtol=0, atol=1e-10)
-    np.testing.assert_allclose(got.diagnostics["nis"], vm.diagnostics["nis"], rtol=1e-9)
-    one = run(plain, tr.y[3], tr.t, tr.u)
-    np.testing.assert_allclose(got.x_hat[3], one.x_hat, rtol=0, atol=1e-10)
-    if form == "ekf-cd":
-        return
-    # a seed's numbers do not depend on the rest of the batch
-    sub = run_seeds_last(fast, tr.y[2:4], tr.t)
-    np.testing.assert_allclose(sub.x_hat, got.x_hat[2:4], rtol=0, atol=1e-13)
-    # with an input, the input term is used by both paths
-    u = 0.5 * np.ones_like(np.asarray(tr.u))
-    fast_u = run_seeds_last(fast, tr.y, tr.t, u)
-    np.testing.assert_allclose(fast_u.x_hat, run_batched(plain, tr.y, tr.t, u).x_hat, rtol=0,
-                               atol=1e-10)
-    assert np.max(np.abs(np.asarray(fast_u.x_hat - got.x_hat))) > 1e-6
 
 
 def test_noise_statistics_follow_the_convention():
