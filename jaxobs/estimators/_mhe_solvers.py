@@ -1,4 +1,4 @@
-"""The MHE window problem and its solvers (Gauss-Newton/LM with a block-tridiagonal step, L-BFGS).
+"""The MHE window problem: cost, Gauss-Newton blocks, block-tridiagonal solves, implicit gradient.
 
 A window has K = N+1 nodes (times k-N..k). Decision variables are the window's states
 z (K, n) (multiple shooting; the process noises are omega_i = z_{i+1} - F(z_i, u_i)). The cost is
@@ -10,7 +10,7 @@ with P the prior (arrival) weight and m_i in {0, 1} masking nodes without a meas
 (the full-information phase). The Gauss-Newton Hessian of J/2 is block tridiagonal, so a step
 is a block-Cholesky (Riccati / RTS-like) sweep over the nodes: O(K n^3).
 
-Every solver returns the optimum through ``_attach_implicit``: forward it is the identity, and
+The solvers (``mhe_optax``) return the optimum through ``attach_implicit``: forward it is the identity, and
 its JVP is the implicit-function-theorem derivative dz* = -H^-1 d(grad J) with H the *exact*
 block-tridiagonal Hessian, so derivatives w.r.t. weights, prior and data are those of the true
 optimum whatever iterations ran (and the iteration loops need no differentiation).
@@ -25,7 +25,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array
 
 # ---------------------------------------------------------------------------------------------
@@ -120,6 +119,53 @@ def block_tridiag_solve(diag, off, rhs):
     return jnp.concatenate([xs, x_last[None]], axis=0)
 
 
+class BlockCholesky(NamedTuple):
+    """H = L L^T with L block lower bidiagonal: diagonal blocks ``lower`` (K, n, n) (lower
+    triangular) and sub-diagonal blocks ``sub`` (K-1, n, n) (L[i+1, i])."""
+
+    lower: Array
+    sub: Array
+
+
+def block_tridiag_cholesky(diag, off) -> BlockCholesky:
+    """The block Cholesky factor of the symmetric positive definite block-tridiagonal H
+    (``block_tridiag_solve``'s diag, off): L[i+1, i] = H[i, i+1]^T L_i^-T,
+    L_{i+1} L_{i+1}^T = H[i+1, i+1] - L[i+1, i] L[i+1, i]^T."""
+
+    def fwd(L_prev, inp):
+        D, B = inp
+        M = tr(jax.scipy.linalg.solve_triangular(L_prev, B, lower=True))
+        L = jnp.linalg.cholesky(D - mm(M, tr(M)))
+        return L, (L, M)
+
+    L0 = jnp.linalg.cholesky(diag[0])
+    _, (Ls, Ms) = jax.lax.scan(fwd, L0, (diag[1:], off))
+    return BlockCholesky(jnp.concatenate([L0[None], Ls], axis=0), Ms)
+
+
+def block_cholesky_solve_t(f: BlockCholesky, w):
+    """x = L^-T w (K, n) for the factor of ``block_tridiag_cholesky`` (a backward sweep)."""
+
+    def solve_t(L, b):
+        return jax.scipy.linalg.solve_triangular(L, b, lower=True, trans="T")
+
+    x_last = solve_t(f.lower[-1], w[-1])
+
+    def bwd(x_next, inp):
+        L, M_next, wi = inp
+        x = solve_t(L, wi - mv(tr(M_next), x_next))
+        return x, x
+
+    _, xs = jax.lax.scan(bwd, x_last, (f.lower[:-1], f.sub, w[:-1]), reverse=True)
+    return jnp.concatenate([xs, x_last[None]], axis=0)
+
+
+def block_cholesky_matvec(f: BlockCholesky, v):
+    """L v (K, n) for the factor of ``block_tridiag_cholesky``."""
+    out = mv(f.lower, v)
+    return out.at[1:].add(mv(f.sub, v[:-1]))
+
+
 def block_tridiag_matvec(diag, off, v):
     """H v for the block-tridiagonal H of ``block_tridiag_solve``."""
     out = mv(diag, v)
@@ -154,24 +200,6 @@ class Model(NamedTuple):
 
     transition: Callable
     output_matrix: np.ndarray
-
-
-class SolverSpec(NamedTuple):
-    """Static solver settings: name ('gauss-newton' | 'lbfgs'), max_iters, tol, damping."""
-
-    name: str
-    max_iters: int
-    tol: float
-    damping: float
-
-
-class SolveInfo(NamedTuple):
-    """Per-window diagnostics: iterations (int), cost J, |grad J|_inf, converged (bool)."""
-
-    iterations: Array
-    cost: Array
-    grad_norm: Array
-    converged: Array
 
 
 def residuals(model: Model, z, d: WindowData):
@@ -250,98 +278,23 @@ def exact_hessian_blocks(model: Model, z, d: WindowData):
     return lin.diag - jnp.concatenate([curv, jnp.zeros_like(curv[:1])], axis=0), lin.off
 
 
-def _grad_half(model: Model, z, d: WindowData):
+def grad_half(model: Model, z, d: WindowData):
     """Gradient of J/2 w.r.t. z (K, n), differentiable in d."""
     return 0.5 * jax.grad(window_cost, argnums=1)(model, z, d)
 
 
-def _converged(spec: SolverSpec, cost, grad_j):
-    """The stopping rule: |grad J|_inf <= tol * max(1, J)."""
-    gnorm = jnp.max(jnp.abs(grad_j))
-    return gnorm, gnorm <= spec.tol * jnp.maximum(1.0, cost)
-
-
-# ---------------------------------------------------------------------------------------------
-# solvers (primal only: their inputs are stop_gradient-ed; derivatives come from the IFT)
-
-
-def _solve_gauss_newton(model: Model, spec: SolverSpec, z0, d: WindowData):
-    """Levenberg-Marquardt-damped Gauss-Newton; each step one block-tridiagonal solve."""
-    lin0 = linearize(model, z0, d)
-    _, done0 = _converged(spec, lin0.cost, 2.0 * lin0.grad)
-
-    def cond(s):
-        z, lin, lam, it, done = s
-        return (~done) & (it < spec.max_iters)
-
-    def body(s):
-        z, lin, lam, it, done = s
-        dd = jnp.diagonal(lin.diag, axis1=-2, axis2=-1)
-        damped = lin.diag + lam * jax.vmap(jnp.diag)(dd)
-        dz = block_tridiag_solve(damped, lin.off, -lin.grad)
-        zt = z + dz
-        lt = linearize(model, zt, d)
-        # accept a decrease, or a change within round-off (near the optimum the cost no longer
-        # resolves the progress that the gradient still shows)
-        slack = 1e-13 * jnp.maximum(1.0, jnp.abs(lin.cost))
-        accept = jnp.isfinite(lt.cost) & (lt.cost <= lin.cost + slack)
-        z = jnp.where(accept, zt, z)
-        lin = jax.tree.map(lambda a, b: jnp.where(accept, a, b), lt, lin)
-        lam = jnp.where(accept, lam * 0.1, jnp.clip(lam * 10.0, 1e-6, 1e12))
-        _, done = _converged(spec, lin.cost, 2.0 * lin.grad)
-        return z, lin, lam, it + 1, done
-
-    init = (z0, lin0, jnp.asarray(spec.damping, z0.dtype), jnp.asarray(0, jnp.int32), done0)
-    z, lin, _, it, done = jax.lax.while_loop(cond, body, init)
-    gnorm, _ = _converged(spec, lin.cost, 2.0 * lin.grad)
-    return z, SolveInfo(it, lin.cost, gnorm, done)
-
-
-def _solve_lbfgs(model: Model, spec: SolverSpec, z0, d: WindowData):
-    """optax.lbfgs (zoom line search) on J(z)."""
-
-    def fun(z):
-        return window_cost(model, z, d)
-
-    opt = optax.lbfgs()
-    vg = optax.value_and_grad_from_state(fun)
-    st0 = opt.init(z0)
-    v0, g0 = jax.value_and_grad(fun)(z0)
-    _, done0 = _converged(spec, v0, g0)
-
-    def cond(s):
-        z, st, v, g, it, done = s
-        return (~done) & (it < spec.max_iters)
-
-    def body(s):
-        z, st, v, g, it, done = s
-        upd, st = opt.update(g, st, z, value=v, grad=g, value_fn=fun)
-        z = optax.apply_updates(z, upd)
-        v, g = vg(z, state=st)
-        _, done = _converged(spec, v, g)
-        return z, st, v, g, it + 1, done
-
-    init = (z0, st0, v0, g0, jnp.asarray(0, jnp.int32), done0)
-    z, _, v, g, it, done = jax.lax.while_loop(cond, body, init)
-    gnorm, _ = _converged(spec, v, g)
-    return z, SolveInfo(it, v, gnorm, done)
-
-
-SOLVERS = {"gauss-newton": _solve_gauss_newton, "lbfgs": _solve_lbfgs}
-
-
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _attach_implicit(model: Model, z_star, d: WindowData):
+def attach_implicit(model: Model, z_star, d: WindowData):
     """Identity on z_star; its JVP is the implicit derivative of the optimum w.r.t. d."""
     return z_star
 
 
-@_attach_implicit.defjvp
-def _attach_implicit_jvp(model: Model, primals, tangents):
+@attach_implicit.defjvp
+def attach_implicit_jvp(model: Model, primals, tangents):
     z_star, d = primals
     _, d_dot = tangents
     z_star = jax.lax.stop_gradient(z_star)
-    _, g_dot = jax.jvp(lambda dd: _grad_half(model, z_star, dd), (d,), (d_dot,))
+    _, g_dot = jax.jvp(lambda dd: grad_half(model, z_star, dd), (d,), (d_dot,))
     diag, off = exact_hessian_blocks(model, z_star, jax.lax.stop_gradient(d))
 
     def matvec(v):
@@ -352,14 +305,3 @@ def _attach_implicit_jvp(model: Model, primals, tangents):
 
     z_dot = jax.lax.custom_linear_solve(matvec, -g_dot, solve, symmetric=True)
     return z_star, z_dot
-
-
-def solve_window(model: Model, spec: SolverSpec, z0, d: WindowData):
-    """Minimise the window cost from the warm start z0 (K, n): (z* (K, n), SolveInfo).
-
-    z* is differentiable w.r.t. every leaf of ``d`` (implicit function theorem); the warm start
-    carries no derivative (the optimum does not depend on it).
-    """
-    solver = SOLVERS[spec.name]
-    z, info = solver(model, spec, jax.lax.stop_gradient(z0), jax.lax.stop_gradient(d))
-    return _attach_implicit(model, z, d), info

@@ -43,15 +43,8 @@ import numpy as np
 from jaxtyping import Array
 
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_shape
-from jaxobs.estimators._mhe_solvers import (
-    SOLVERS,
-    Model,
-    SolveInfo,
-    SolverSpec,
-    WindowData,
-    solve_window,
-    window_cost,
-)
+from jaxobs.estimators._mhe_solvers import Model, WindowData, window_cost
+from jaxobs.estimators.mhe_optax import SOLVERS, SolveInfo, SolverSpec, solve_window
 from jaxobs.estimators.base import EstimateResult, Estimator, Observation, StepOutput
 from jaxobs.systems.base import ControlAffineSystem
 
@@ -71,10 +64,15 @@ class MHEConfig(eqx.Module):
         horizon: N >= 1, the number of process-noise intervals in a window (N+1 nodes).
         mhe_dt: the MHE sample time, a whole multiple of the measurement sample time.
         discretisation: "rk4" or "euler" (the paper's), the model F at mhe_dt.
-        solver: "gauss-newton" (Levenberg-Marquardt-damped Gauss-Newton, block-tridiagonal
-            step) or "lbfgs" (optax.lbfgs with its zoom line search).
-        max_iters, tol: stop when |grad V|_inf <= tol * max(1, V) or after max_iters.
-        damping: the initial Levenberg-Marquardt damping (gauss-newton only).
+        solver: the window solver (``mhe_optax``): "gauss-newton" (the block-tridiagonal
+            Gauss-Newton direction chained with optax's backtracking line search), "lbfgs"
+            (optax.lbfgs preconditioned by the same block-tridiagonal Hessian) or
+            "lbfgs-plain" (optax.lbfgs on the states, no preconditioning).
+        max_iters, tol, step_tol: converged when |grad V|_inf <= tol * max(1, V) or when a step
+            moves the window by at most step_tol * max(1, |chi|_inf); else stop after
+            max_iters (default 20 for gauss-newton, 500 for the L-BFGS solvers), unconverged.
+        damping: a Levenberg-Marquardt damping lambda (diag H scaled by 1 + lambda) of the
+            Gauss-Newton direction (gauss-newton only).
         arrival: "fixed" (the paper: weight arrival_weight in every window) or "ekf" (the
             arrival prior is an EKF that runs N samples behind, on the data before the
             window: mean x_a and covariance P, started at (x0_hat, prior_weight^-1), at each
@@ -95,6 +93,7 @@ class MHEConfig(eqx.Module):
     tol: float = eqx.field(static=True)
     damping: float = eqx.field(static=True)
     arrival: str = eqx.field(static=True)
+    step_tol: float = eqx.field(static=True)
 
     def __init__(
         self,
@@ -111,6 +110,7 @@ class MHEConfig(eqx.Module):
         tol: float = 1e-6,
         damping: float = 0.0,
         arrival: str = "fixed",
+        step_tol: float = 1e-12,
     ):
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
             raise JaxobsError(f"horizon: expected an integer >= 1, got {horizon!r}")
@@ -126,6 +126,8 @@ class MHEConfig(eqx.Module):
             raise JaxobsError(f"max_iters: expected an integer >= 1, got {max_iters!r}")
         if not (np.isfinite(tol) and tol >= 0):
             raise JaxobsError(f"tol: expected a non-negative number, got {tol!r}")
+        if not (np.isfinite(step_tol) and step_tol >= 0):
+            raise JaxobsError(f"step_tol: expected a non-negative number, got {step_tol!r}")
         if not (np.isfinite(damping) and damping >= 0):
             raise JaxobsError(f"damping: expected a non-negative number, got {damping!r}")
         for name, w in (("arrival_weight", arrival_weight), ("process_weight", process_weight),
@@ -144,6 +146,7 @@ class MHEConfig(eqx.Module):
         self.tol = float(tol)
         self.damping = float(damping)
         self.arrival = arrival
+        self.step_tol = float(step_tol)
 
     @classmethod
     def from_log_weights(cls, log_arrival, log_process, log_measurement, log_prior=0.0, **kw):
@@ -240,7 +243,8 @@ def _model(system: ControlAffineSystem, config: MHEConfig) -> Model:
 
 
 def _spec(config: MHEConfig) -> SolverSpec:
-    return SolverSpec(config.solver, config.max_iters, config.tol, config.damping)
+    return SolverSpec(config.solver, config.max_iters, config.tol, config.damping,
+                      config.step_tol)
 
 
 def check_config(config: MHEConfig, system: ControlAffineSystem) -> MHEConfig:
