@@ -244,7 +244,7 @@ def linearize(model: Model, z, d: WindowData) -> Linearization:
         z[:-1], d.u[:-1]
     )
     C = jnp.asarray(model.output_matrix)
-    hz = z @ C.T
+    hz = mv(C, z)  # products as broadcast sums: batched tiny dot_generals are slow on CPU
     r0 = z[0] - d.x_bar
     rw = z[1:] - fz
     rv = d.y - hz
@@ -252,13 +252,13 @@ def linearize(model: Model, z, d: WindowData) -> Linearization:
     Wr0 = mv(P, r0)
     Wrw = mv(Ww, rw)  # (K-1, n)
     Wrv = m[:, None] * mv(Wv, rv)  # (K, p)
-    cost = r0 @ Wr0 + jnp.sum(rw * Wrw) + jnp.sum(rv * Wrv)
+    cost = jnp.sum(r0 * Wr0) + jnp.sum(rw * Wrw) + jnp.sum(rv * Wrv)
     zero_n = jnp.zeros_like(r0)[None]
-    grad = (-(Wrv @ C) + jnp.concatenate([Wr0[None], Wrw], axis=0)
+    grad = (-mv(tr(C), Wrv) + jnp.concatenate([Wr0[None], Wrw], axis=0)
             - jnp.concatenate([mv(tr(A), Wrw), zero_n], axis=0))
     WA = mm(Ww, A)  # (K-1, n, n)
     zero_nn = jnp.zeros_like(P)[None]
-    diag = (m[:, None, None] * (C.T @ Wv @ C)
+    diag = (m[:, None, None] * mm(tr(C), mm(Wv, C))
             + jnp.concatenate([P[None], jnp.broadcast_to(Ww, (K - 1,) + Ww.shape)], axis=0)
             + jnp.concatenate([mm(tr(A), WA), zero_nn], axis=0))
     off = -tr(WA)  # H[i, i+1] = -A_i^T Ww

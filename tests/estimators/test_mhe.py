@@ -58,43 +58,62 @@ _residual_jac = jax.jit(jax.jacfwd(_residual), static_argnames=("dt", "scheme"))
 
 
 def _scipy_window_cost(config, window, z0):
-    """Solve the window with scipy's least_squares (TRF) on the residual form: (cost, z)."""
+    """Solve the window with scipy's least_squares (MINPACK LM, tight tolerances) on the residual
+    form: (cost, z)."""
     chol = [jnp.linalg.cholesky(w) for w in (
         window.prior_weight, window.process_weight, window.measurement_weight)]
     args = (window, chol, config.mhe_dt, config.discretisation)
     sol = least_squares(lambda v: np.asarray(_residual(v, *args)), np.asarray(z0).ravel(),
-                        jac=lambda v: np.asarray(_residual_jac(v, *args)), method="trf",
-                        ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=1000)
+                        jac=lambda v: np.asarray(_residual_jac(v, *args)), method="lm", x_scale="jac",
+                        ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=2000)
     return 2.0 * sol.cost, sol.x.reshape(z0.shape)  # scipy's cost is half the sum of squares
 
 
-@pytest.mark.parametrize("solver,arrival", [("gauss-newton", "fixed"), ("gauss-newton", "ekf"),
-                                            ("lbfgs", "fixed")])
-def test_window_optimum_matches_scipy(short_truth, solver, arrival):
-    """Along a run on the paper's scenario, each window's cost equals scipy's optimum (1e-6)."""
-    sc, tr = short_truth
-    cfg = MHEConfig(mhe_dt=0.05, solver=solver, arrival=arrival)
-    idx = mhe_sample_indices(tr.t, cfg.mhe_dt)
-    y, u = tr.y[0, idx], tr.u[idx]
-    @jax.jit
-    def step(st, yk, uk):
-        window, z_warm, _ = next_window(cfg, sc.system, st, yk, uk)
-        return mhe_step(cfg, sc.system, st, yk, uk), window, z_warm
+def _window_sequence(cfg, system, y, u):
+    """Run the MHE over (y (M, p), u (M, s)): each sample's window, warm start, optimum, info."""
 
-    st = mhe_init(cfg, sc.system, jnp.zeros(4))
-    checked = 0
-    for k in range(24):  # full information (k <= 10) and moving windows
-        (st, x_hat, info), window, z_warm = step(st, y[k], u[k])
-        assert bool(info.converged), (k, info)
-        if k in (0, 3, 10, 11, 17, 23):
-            ref_cost, ref_z = _scipy_window_cost(cfg, window, z_warm)
-            ours = float(window_objective(cfg, sc.system, st.z, window))
-            assert ours == pytest.approx(float(info.cost), rel=1e-12)
-            assert ours == pytest.approx(ref_cost, rel=1e-6), (k, ours, ref_cost)
-            np.testing.assert_allclose(np.asarray(st.z), ref_z, atol=1e-4)
-            np.testing.assert_allclose(np.asarray(x_hat), ref_z[min(k, cfg.horizon)], atol=1e-4)
-            checked += 1
-    assert checked == 6
+    @jax.jit
+    def scan(y, u):
+        def body(st, inp):
+            window, z_warm, _ = next_window(cfg, system, st, *inp)
+            st, x_hat, info = mhe_step(cfg, system, st, *inp)
+            return st, (window, z_warm, st.z, x_hat, info)
+
+        return jax.lax.scan(body, mhe_init(cfg, system, jnp.zeros(4)), (y, u))[1]
+
+    return jax.tree.map(np.asarray, scan(y, u))
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "lbfgs"])
+@pytest.mark.parametrize("weighting", ["paper", "noise-model"])
+def test_every_window_optimum_matches_scipy(short_truth, solver, weighting):
+    """Every window of a run (full information, then moving) is solved to scipy's optimum:
+    states to 1e-8 (5e-8, see below), cost to 1e-12 (relative), our gradient no larger than at
+    scipy's solution, with the paper's weights and the noise-model weights (process weight 2e5,
+    measurement 10, EKF arrival). tol 1e-10: at the default 1e-6 the states agree to about 1e-6
+    (the Gauss-Newton rate is linear on these residuals), the costs to 1e-12."""
+    sc, tr = short_truth
+    cfg = (MHEConfig(mhe_dt=0.05, solver=solver, tol=1e-10) if weighting == "paper"
+           else noise_model_config(sc, 0.05, solver=solver, tol=1e-10))
+    idx = mhe_sample_indices(tr.t, cfg.mhe_dt)[:16]  # windows 0..10 grow, 11.. move
+    windows, z_warm, z_opt, x_hat, info = _window_sequence(cfg, sc.system, tr.y[0, idx],
+                                                           tr.u[idx])
+    assert info.converged.all(), info
+    # scipy stops on cost changes, which resolve the states only to about sqrt(eps J / lambda_min)
+    # ~ 3e-8 on the noise-model weights (its |grad J| up to 7e-8 there, ours <= 2e-9; the
+    # gradient check below is the sharp one), hence 5e-8 there
+    atol = 1e-8 if weighting == "paper" else 5e-8
+    grad = jax.jit(jax.grad(lambda z, w: window_objective(cfg, sc.system, z, w)))
+    for k in range(idx.size):
+        window = jax.tree.map(lambda a, k=k: a[k], windows)
+        ref_cost, ref_z = _scipy_window_cost(cfg, window, z_warm[k])
+        ours = float(window_objective(cfg, sc.system, jnp.asarray(z_opt[k]), window))
+        assert ours == pytest.approx(float(info.cost[k]), rel=1e-12)
+        assert ours == pytest.approx(ref_cost, rel=1e-12, abs=1e-12), (k, ours, ref_cost)
+        np.testing.assert_allclose(z_opt[k], ref_z, rtol=0, atol=atol, err_msg=f"window {k}")
+        np.testing.assert_allclose(x_hat[k], ref_z[min(k, cfg.horizon)], rtol=0, atol=atol)
+        g_ours, g_ref = (np.max(np.abs(np.asarray(grad(z, window)))) for z in (z_opt[k], ref_z))
+        assert g_ours <= max(g_ref, 1e-9 * max(1.0, ours)), (k, g_ours, g_ref)
 
 
 def test_estimator_shape_matches_batched_runner():
