@@ -583,6 +583,35 @@ def convergence_statistics(diagnostics: MHEDiagnostics) -> dict:
         "iterations_median": float(np.median(it)) if n else float("nan"),
         "iterations_max": int(it.max()) if n else 0,
         "nonfinite_cost_steps": int((~np.isfinite(cost)).sum()),
+        "grad_norm_max": float(np.max(np.asarray(diagnostics.grad_norm)[solved])) if n
+        else float("nan"),
+    }
+
+
+SOLVER_CHAINS = {
+    "gauss-newton": "optax.chain(scale_by_block_gauss_newton, "
+                    "scale_by_backtracking_linesearch)",
+    "lbfgs": "optax.lbfgs on z = z0 + L^-T w (L L^T the block-tridiagonal Gauss-Newton Hessian)",
+    "lbfgs-plain": "optax.lbfgs on z",
+}
+
+
+def solver_summary(config: MHEConfig, stats: dict) -> dict:
+    """The window solver and how its windows went (``convergence_statistics``), JSON-ready:
+    name, chain, tol, max_iters, converged_fraction, iterations median / max, the unconverged
+    windows and their seeds (reported, never averaged away)."""
+    return {
+        "name": config.solver,
+        "chain": SOLVER_CHAINS[config.solver],
+        "tol": config.tol,
+        "max_iters": config.max_iters,
+        "windows": stats["solves"],
+        "converged_fraction": stats["converged_share"],
+        "iterations_median": stats["iterations_median"],
+        "iterations_max": stats["iterations_max"],
+        "unconverged_windows": stats["unconverged_steps"],
+        "unconverged_seeds": stats["unconverged_seeds"],
+        "grad_norm_max": stats["grad_norm_max"],
     }
 
 
@@ -602,5 +631,6 @@ __all__ = [
     "next_window",
     "run_mhe_batched",
     "samples_per_mhe_step",
+    "solver_summary",
     "window_objective",
 ]

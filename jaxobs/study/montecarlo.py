@@ -402,6 +402,7 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
         convergence_statistics,
         mhe_sample_indices,
         run_mhe_batched,
+        solver_summary,
     )
 
     if study is not None and study.mhe.weighting == "noise-model":
@@ -432,6 +433,7 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
         diags.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:k], res.diagnostics))
         joined = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *diags)
         extra["convergence"] = convergence_statistics(joined)
+        extra["solver"] = solver_summary(config, extra["convergence"])
         return t_hat, np.asarray(res.x_hat)[:k]
 
     return Prepared(run, extra)

@@ -258,3 +258,59 @@ def test_chunked_vmap_equals_vmap():
         got = _chunked_vmap(fn, (a, b), chunk)
         for g, w in zip(got, want, strict=True):
             np.testing.assert_array_equal(g, w)
+
+
+@pytest.fixture(scope="module")
+def moving_window(short_truth):
+    """The 8th window (horizon 4: a moving one) of seed 0 and its warm start."""
+    sc, tr = short_truth
+    cfg = MHEConfig(mhe_dt=0.05, horizon=4)
+    idx = mhe_sample_indices(tr.t, cfg.mhe_dt)[:8]
+    windows, z_warm, _, _, _ = _window_sequence(cfg, sc.system, tr.y[0, idx], tr.u[idx])
+    return sc, cfg, jax.tree.map(lambda a: jnp.asarray(a[-1]), windows), jnp.asarray(z_warm[-1])
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "lbfgs", "lbfgs-plain"])
+def test_implicit_gradient_for_every_solver(moving_window, solver):
+    """d chi*/d(weights, prior, data) of one moving window through ``solve_window`` (the implicit
+    derivative at the optimum) == central finite differences of the solver's own optimum."""
+    from jaxobs.estimators._mhe_solvers import Model
+    from jaxobs.estimators.mhe_optax import SolverSpec, solve_window
+
+    sc, cfg, window, z_warm = moving_window
+    model = Model(discretise(sc.system, cfg.mhe_dt, cfg.discretisation), np.asarray(sc.system.C))
+    spec = SolverSpec(solver, 2000, 1e-13, 0.0, 0.0)
+
+    @jax.jit
+    def x_star(p):  # (log process scale, log measurement scale, prior mean shift, y shift)
+        d = window._replace(process_weight=window.process_weight * jnp.exp(p[0]),
+                            measurement_weight=window.measurement_weight * jnp.exp(p[1]),
+                            x_bar=window.x_bar + p[2], y=window.y.at[-1, 0].add(p[3]))
+        return solve_window(model, spec, z_warm, d)[0][-1]
+
+    p0 = jnp.zeros(4)
+    jac = np.asarray(jax.jit(jax.jacfwd(x_star))(p0))
+    eps = 1e-5
+    fd = np.stack([(x_star(p0.at[i].add(eps)) - x_star(p0.at[i].add(-eps))) / (2 * eps)
+                   for i in range(4)], axis=-1)
+    np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
+    assert np.all(np.abs(fd).max(axis=0) > 1e-4)  # every parameter moves the estimate
+
+
+def test_montecarlo_json_reports_the_solver():
+    """The Monte Carlo entry's extra: solver name and chain, converged fraction, iterations."""
+    import json
+
+    from jaxobs.study import montecarlo as MC
+
+    sc = paper_scenario(dt=0.01, t_final=1.0)
+    tr = simulate(sc, 2)
+    _, x_hat, extra = MC.run_estimator_on_truth("mhe", sc, tr.t, tr.y, tr.u, chunk=2,
+                                                horizon=4)
+    summary = extra["solver"]
+    assert summary["name"] == "gauss-newton" and "scale_by_block_gauss_newton" in summary["chain"]
+    assert summary["windows"] == 2 * 21 and summary["converged_fraction"] == 1.0
+    assert summary["unconverged_windows"] == 0 and summary["unconverged_seeds"] == []
+    assert 1 <= summary["iterations_median"] <= summary["iterations_max"] <= 20
+    assert 0 <= summary["grad_norm_max"] <= 1e-6 * 100
+    json.dumps(extra["solver"])
