@@ -4,12 +4,16 @@
     python benchmarks/mhe.py --quick    # fewer seeds, shorter runs (a smoke test)
 
 Prints, all measured in this run (medians of repeats where a run is short):
-1. jaxobs MHE (default config: the paper's weights, Euler, Gauss-Newton) per seed-step for
-   1000 seeds at dt = 0.05 and 100 seeds at dt = 0.001 over 15 s (wall time, compile apart);
+1. jaxobs MHE (default config: the paper's weights, Euler, the optax Gauss-Newton chain) per
+   seed-step for 1000 seeds at dt = 0.05 and 100 seeds at dt = 0.001 over 15 s (wall time,
+   compile apart), and the noise-model weights at dt = 0.001 (the study's finest row), target
+   45 s;
 2. the reference: CasADi + IPOPT (or, without casadi, scipy least_squares, labelled) solving
    the same windows of seed 0 one after another from the same warm starts, per window, and
    the largest relative cost difference between the two optima; the ratio and the 20x floor;
-3. Gauss-Newton against optax L-BFGS: iterations and time to the same optimum;
+3. the window solvers (``jaxobs.estimators.mhe_optax``): the Gauss-Newton chain, L-BFGS
+   preconditioned by the block-tridiagonal Hessian and plain L-BFGS, iterations and time to the
+   same optimum, on the paper's and the noise-model weights;
 4. L2 errors (5..15 s and 0..15 s, medians over seeds) at MHE dt = 0.1, 0.05, 0.001 on the
    EKF's truth (dt = 0.001, every k-th measurement) for the paper's weights and for the
    noise-model weights, the paper's own way (truth re-simulated at the MHE dt) beside them,
@@ -252,14 +256,23 @@ def main(argv=None) -> int:
     M001 = res001.x_hat.shape[1]
     per001 = r001 / (s_fine * M001)
     st001 = mhe.convergence_statistics(res001.diagnostics)
-    verdict = "PASS" if c001 + r001 < 120 and t_fine == 15.0 else (
+    verdict = "PASS" if c001 + r001 < 45 and t_fine == 15.0 else (
         "FAIL" if t_fine == 15.0 else "n/a (quick)")
     print(f"  dt = 0.001: {s_fine} seeds x {M001} steps ({t_fine:g} s) in {r001:.1f} s run + "
-          f"{c001:.1f} s compile = {r001 + c001:.1f} s [target < 120 s: {verdict}] (run CPU "
+          f"{c001:.1f} s compile = {r001 + c001:.1f} s [target < 45 s: {verdict}] (run CPU "
           f"time {cpu001:.1f} s; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} "
           f"cores) -> "
           f"{per001 * 1e6:.1f} us per seed-step; converged {st001['converged_share']:.4f}, "
           f"iterations mean {st001['iterations_mean']:.2f} max {st001['iterations_max']}")
+
+    cfg_nm = mhe.noise_model_config(sc_f, 0.001)
+    res_nm, c_nm, r_nm, _ = aot_run(cfg_nm, system, tr_f)
+    st_nm = mhe.convergence_statistics(res_nm.diagnostics)
+    print(f"  dt = 0.001, noise-model weights (the study's row): {r_nm:.1f} s run + {c_nm:.1f} s "
+          f"compile = {r_nm + c_nm:.1f} s [target < 45 s: "
+          f"{'PASS' if r_nm + c_nm < 45 else 'FAIL'}{'' if t_fine == 15.0 else ', quick'}]; "
+          f"converged {st_nm['converged_share']:.4f}, iterations median "
+          f"{st_nm['iterations_median']:.0f} max {st_nm['iterations_max']}")
 
     print("\n[2] reference, seed 0's windows one at a time from the same warm starts, timed "
           "in rounds between the jaxobs runs above:")
@@ -280,21 +293,28 @@ def main(argv=None) -> int:
     s_cmp = 20 if quick else 100
     sub = jax.tree.map(lambda a: a[:s_cmp] if a.ndim and a.shape[0] == s_coarse else a, tr)
     out = {}
-    for solver in ("gauss-newton", "lbfgs"):
-        cfg = mhe.MHEConfig(mhe_dt=0.05, solver=solver)
-        r, tt = timed(lambda cfg=cfg: mhe.run_mhe_batched(cfg, system, sub.y, sub.t, sub.u), 1)
-        out[solver] = (r, tt, mhe.convergence_statistics(r.diagnostics))
     print(f"\n[3] solvers to the same optimum (tol {cfg05.tol:g} on |grad V|_inf / max(1, V)), "
           f"{s_cmp} seeds, dt = 0.05:")
-    for solver, (_r, tt, st) in out.items():
-        print(f"  {solver:13s}: {tt / (s_cmp * M05) * 1e6:8.1f} us per seed-step, iterations "
-              f"mean {st['iterations_mean']:.1f} median {st['iterations_median']:.0f} max "
-              f"{st['iterations_max']}, converged {st['converged_share']:.4f}")
-    dx = np.max(np.abs(np.asarray(out["gauss-newton"][0].x_hat - out["lbfgs"][0].x_hat)))
-    dc = np.max(np.abs(np.asarray(out["gauss-newton"][0].diagnostics.cost)
-                       - np.asarray(out["lbfgs"][0].diagnostics.cost))
-                / np.asarray(out["gauss-newton"][0].diagnostics.cost))
-    print(f"  max |x_hat difference| {dx:.1e}, max rel cost difference {dc:.1e}")
+    for weights, solvers in (("paper", ("gauss-newton", "lbfgs", "lbfgs-plain")),
+                             ("noise-model", ("gauss-newton", "lbfgs"))):
+        for solver in solvers:
+            cfg = (mhe.MHEConfig(mhe_dt=0.05, solver=solver) if weights == "paper"
+                   else mhe.noise_model_config(sc, 0.05, solver=solver))
+            r, tt = timed(lambda cfg=cfg: mhe.run_mhe_batched(cfg, system, sub.y, sub.t, sub.u),
+                          1)
+            st = mhe.convergence_statistics(r.diagnostics)
+            if weights == "paper":
+                out[solver] = r
+            print(f"  {weights:11s} {solver:12s}: {tt / (s_cmp * M05) * 1e6:8.1f} us per "
+                  f"seed-step, iterations mean {st['iterations_mean']:.1f} median "
+                  f"{st['iterations_median']:.0f} max {st['iterations_max']}, converged "
+                  f"{st['converged_share']:.4f}")
+    dx = np.max(np.abs(np.asarray(out["gauss-newton"].x_hat - out["lbfgs"].x_hat)))
+    dc = np.max(np.abs(np.asarray(out["gauss-newton"].diagnostics.cost)
+                       - np.asarray(out["lbfgs"].diagnostics.cost))
+                / np.asarray(out["gauss-newton"].diagnostics.cost))
+    print(f"  paper weights, gauss-newton vs lbfgs: max |x_hat difference| {dx:.1e}, max rel "
+          f"cost difference {dc:.1e}")
 
     # ---- 4. errors
     s_err = 20 if quick else 100

@@ -10,10 +10,10 @@ with P the prior (arrival) weight and m_i in {0, 1} masking nodes without a meas
 (the full-information phase). The Gauss-Newton Hessian of J/2 is block tridiagonal, so a step
 is a block-Cholesky (Riccati / RTS-like) sweep over the nodes: O(K n^3).
 
-The solvers (``mhe_optax``) return the optimum through ``attach_implicit``: forward it is the identity, and
-its JVP is the implicit-function-theorem derivative dz* = -H^-1 d(grad J) with H the *exact*
-block-tridiagonal Hessian, so derivatives w.r.t. weights, prior and data are those of the true
-optimum whatever iterations ran (and the iteration loops need no differentiation).
+The solvers (``mhe_optax``) return the optimum through ``attach_implicit``: forward it is the
+identity, and its JVP is the implicit-function-theorem derivative dz* = -H^-1 d(grad J) with H
+the *exact* block-tridiagonal Hessian, so derivatives w.r.t. weights, prior and data are those of
+the true optimum whatever iterations ran (and the iteration loops need no differentiation).
 """
 
 from __future__ import annotations

@@ -44,8 +44,8 @@ from jaxtyping import Array
 
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_shape
 from jaxobs.estimators._mhe_solvers import Model, WindowData, window_cost
-from jaxobs.estimators.mhe_optax import SOLVERS, SolveInfo, SolverSpec, solve_window
 from jaxobs.estimators.base import EstimateResult, Estimator, Observation, StepOutput
+from jaxobs.estimators.mhe_optax import SOLVERS, SolveInfo, SolverSpec, solve_window
 from jaxobs.systems.base import ControlAffineSystem
 
 DISCRETISATIONS = ("rk4", "euler")

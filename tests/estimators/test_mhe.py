@@ -64,8 +64,8 @@ def _scipy_window_cost(config, window, z0):
         window.prior_weight, window.process_weight, window.measurement_weight)]
     args = (window, chol, config.mhe_dt, config.discretisation)
     sol = least_squares(lambda v: np.asarray(_residual(v, *args)), np.asarray(z0).ravel(),
-                        jac=lambda v: np.asarray(_residual_jac(v, *args)), method="lm", x_scale="jac",
-                        ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=2000)
+                        jac=lambda v: np.asarray(_residual_jac(v, *args)), method="lm",
+                        x_scale="jac", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=2000)
     return 2.0 * sol.cost, sol.x.reshape(z0.shape)  # scipy's cost is half the sum of squares
 
 
