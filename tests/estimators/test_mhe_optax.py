@@ -1,0 +1,94 @@
+"""The window solvers as optax transformations: the Gauss-Newton direction on a quadratic window,
+the chain with optax's line search, the block Cholesky factor of the L-BFGS preconditioner."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import jaxobs
+from jaxobs.estimators._mhe_solvers import (
+    Model,
+    WindowData,
+    block_cholesky_matvec,
+    block_cholesky_solve_t,
+    block_tridiag_cholesky,
+    linearize,
+    window_cost,
+)
+from jaxobs.estimators.mhe_optax import (
+    SolverSpec,
+    WindowProblem,
+    scale_by_block_gauss_newton,
+    solve_window,
+)
+
+assert jaxobs  # float64
+
+K, N_X = 5, 2
+A_LIN = np.array([[1.0, 0.1], [-0.2, 0.95]])
+
+
+def _linear_window():
+    """A window with a linear model F(x, u) = A x + u: J is quadratic in z."""
+    rng = np.random.default_rng(3)
+    model = Model(lambda x, u: jnp.asarray(A_LIN) @ x + u, np.array([[1.0, 0.0]]))
+    d = WindowData(x_bar=jnp.asarray(rng.normal(size=N_X)), prior_weight=2.0 * jnp.eye(N_X),
+                   process_weight=jnp.diag(jnp.array([50.0, 20.0])),
+                   measurement_weight=jnp.eye(1) * 4.0, y=jnp.asarray(rng.normal(size=(K, 1))),
+                   u=jnp.asarray(0.1 * rng.normal(size=(K, N_X))),
+                   mask=jnp.array([1.0, 1.0, 0.0, 1.0, 1.0]))
+    return model, d
+
+
+def _dense_minimizer(model, d):
+    """argmin J by a dense Newton step from zero (J is quadratic)."""
+    z0 = jnp.zeros((K, N_X))
+    g = jax.grad(lambda z: window_cost(model, z, d))(z0).ravel()
+    H = jax.hessian(lambda z: window_cost(model, z.reshape(K, N_X), d))(z0.ravel())
+    return (-np.linalg.solve(np.asarray(H), np.asarray(g))).reshape(K, N_X)
+
+
+def test_gauss_newton_direction_in_an_optax_chain_solves_a_quadratic_window():
+    model, d = _linear_window()
+    want = _dense_minimizer(model, d)
+    opt = optax.chain(scale_by_block_gauss_newton(),
+                      optax.scale_by_backtracking_linesearch(max_backtracking_steps=10))
+    z = jnp.zeros((K, N_X))
+
+    @jax.jit
+    def one_update(z):
+        lin = linearize(model, z, d)
+        return opt.update(2.0 * lin.grad, opt.init(z), z, value=lin.cost, grad=2.0 * lin.grad,
+                          value_fn=lambda zz, window: window_cost(model, zz, window.data),
+                          window=WindowProblem(d, lin.diag, lin.off))
+
+    upd, state = one_update(z)
+    np.testing.assert_allclose(np.asarray(z + upd), want, atol=1e-12)  # one full step
+    assert float(state[1].learning_rate) == 1.0
+    # the jaxobs loop over the chain (and over preconditioned L-BFGS)
+    for name in ("gauss-newton", "lbfgs"):
+        spec = SolverSpec(name, 50, 1e-12, 0.0)
+        z_star, info = jax.jit(lambda z0, spec=spec: solve_window(model, spec, z0, d))(z)
+        np.testing.assert_allclose(np.asarray(z_star), want, atol=1e-10)
+        assert bool(info.converged) and float(info.grad_norm) < 1e-10
+        if name == "gauss-newton":
+            assert int(info.iterations) == 1  # a quadratic window: one Gauss-Newton step
+
+
+def test_block_cholesky_factor_and_solves_match_dense():
+    model, d = _linear_window()
+    lin = linearize(model, jnp.zeros((K, N_X)), d)
+    H = np.zeros((K * N_X, K * N_X))
+    for i in range(K):
+        H[i * 2:i * 2 + 2, i * 2:i * 2 + 2] = lin.diag[i]
+        if i < K - 1:
+            H[i * 2:i * 2 + 2, i * 2 + 2:i * 2 + 4] = lin.off[i]
+            H[i * 2 + 2:i * 2 + 4, i * 2:i * 2 + 2] = np.asarray(lin.off[i]).T
+    f = block_tridiag_cholesky(lin.diag, lin.off)
+    L = np.linalg.cholesky(H)
+    w = np.random.default_rng(0).normal(size=(K, N_X))
+    np.testing.assert_allclose(np.asarray(block_cholesky_matvec(f, jnp.asarray(w))).ravel(),
+                               L @ w.ravel(), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(block_cholesky_solve_t(f, jnp.asarray(w))).ravel(),
+                               np.linalg.solve(L.T, w.ravel()), atol=1e-12)
