@@ -41,12 +41,21 @@ def _linear_window():
     return model, d
 
 
+def _dense_hessian(lin):
+    """The (K n, K n) matrix of the block-tridiagonal blocks of ``linearize``."""
+    H = np.zeros((K * N_X, K * N_X))
+    for i in range(K):
+        H[i * 2:i * 2 + 2, i * 2:i * 2 + 2] = lin.diag[i]
+        if i < K - 1:
+            H[i * 2:i * 2 + 2, i * 2 + 2:i * 2 + 4] = lin.off[i]
+            H[i * 2 + 2:i * 2 + 4, i * 2:i * 2 + 2] = np.asarray(lin.off[i]).T
+    return H
+
+
 def _dense_minimizer(model, d):
-    """argmin J by a dense Newton step from zero (J is quadratic)."""
-    z0 = jnp.zeros((K, N_X))
-    g = jax.grad(lambda z: window_cost(model, z, d))(z0).ravel()
-    H = jax.hessian(lambda z: window_cost(model, z.reshape(K, N_X), d))(z0.ravel())
-    return (-np.linalg.solve(np.asarray(H), np.asarray(g))).reshape(K, N_X)
+    """argmin J by a dense Newton step from zero (J is quadratic, its Hessian the GN one)."""
+    lin = linearize(model, jnp.zeros((K, N_X)), d)
+    return (-np.linalg.solve(_dense_hessian(lin), np.asarray(lin.grad).ravel())).reshape(K, N_X)
 
 
 def test_gauss_newton_direction_in_an_optax_chain_solves_a_quadratic_window():
@@ -79,12 +88,7 @@ def test_gauss_newton_direction_in_an_optax_chain_solves_a_quadratic_window():
 def test_block_cholesky_factor_and_solves_match_dense():
     model, d = _linear_window()
     lin = linearize(model, jnp.zeros((K, N_X)), d)
-    H = np.zeros((K * N_X, K * N_X))
-    for i in range(K):
-        H[i * 2:i * 2 + 2, i * 2:i * 2 + 2] = lin.diag[i]
-        if i < K - 1:
-            H[i * 2:i * 2 + 2, i * 2 + 2:i * 2 + 4] = lin.off[i]
-            H[i * 2 + 2:i * 2 + 4, i * 2:i * 2 + 2] = np.asarray(lin.off[i]).T
+    H = _dense_hessian(lin)
     f = block_tridiag_cholesky(lin.diag, lin.off)
     L = np.linalg.cholesky(H)
     w = np.random.default_rng(0).normal(size=(K, N_X))
