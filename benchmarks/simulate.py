@@ -1,7 +1,9 @@
 """Time the truth simulation: 1000 seeds x 15000 steps of the paper convention, ns per seed-step.
 
-Baseline in the same run: the same Euler recursion in NumPy, vectorised over seeds with a Python
-loop over time (what a hand-written study script does), timed on the first 1500 steps.
+Both generators: "philox" (the default, ``jaxobs.random``) and "threefry" (the earlier
+``jax.random`` path). Baseline in the same run: the same Euler recursion in NumPy, vectorised
+over seeds with a Python loop over time (what a hand-written study script does), timed on the
+first 1500 steps.
 
     python benchmarks/simulate.py [--seeds 1000] [--repeats 3]
 """
@@ -42,23 +44,27 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    sc = paper_scenario()
-    n = sc.n_steps
-    simulate(sc, args.seeds).x.block_until_ready()  # compile
-    times = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        simulate(sc, args.seeds).x.block_until_ready()
-        times.append(time.perf_counter() - t0)
-    jax_ns = np.median(times) / (args.seeds * n) * 1e9
+    def timed(generator: str) -> float:
+        sc = paper_scenario(generator=generator)
+        simulate(sc, args.seeds).x.block_until_ready()  # compile
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            simulate(sc, args.seeds).x.block_until_ready()
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times))
+
+    n = paper_scenario().n_steps
+    med = {g: timed(g) for g in ("philox", "threefry")}
     base_steps = n // 10
     base = [numpy_euler(args.seeds, base_steps) for _ in range(args.repeats)]
     np_ns = np.median(base) / (args.seeds * base_steps) * 1e9
     print(f"seeds={args.seeds} steps={n} (paper convention, float64)")
-    print(f"jaxobs.simulate : {jax_ns:8.1f} ns/seed-step  (median of {args.repeats}, "
-          f"{np.median(times):.2f} s total)")
-    print(f"numpy baseline  : {np_ns:8.1f} ns/seed-step  ({base_steps} steps)")
-    print(f"ratio           : {np_ns / jax_ns:8.1f}x faster than the numpy baseline")
+    for g, sec in med.items():
+        ns = sec / (args.seeds * n) * 1e9
+        print(f"jaxobs.simulate {g:8s}: {ns:8.1f} ns/seed-step  (median of {args.repeats}, "
+              f"{sec:.2f} s total; {np_ns / ns:.2f}x the numpy baseline)")
+    print(f"numpy baseline          : {np_ns:8.1f} ns/seed-step  ({base_steps} steps)")
 
 
 if __name__ == "__main__":

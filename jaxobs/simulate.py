@@ -10,7 +10,13 @@ Noise conventions (``Scenario.noise``), with w_k ~ N(0, noise_cov) of dimension 
   Euler-Maruyama on the grid); y_k = C x_k + D v_k with v_k ~ N(0, noise_cov) drawn independently.
 - ``none``: a diffrax ODE solve (Dopri8, rtol 1e-12, atol 1e-13) sampled on the grid; y = C x.
 
-Seed s uses ``jax.random.PRNGKey(s)``: the same seed gives the same bits whatever the batch.
+Random numbers (``Scenario.generator``): ``"philox"`` (the default) draws the paper convention's
+w_k from ``jaxobs.random`` (Philox4x32-10 keyed by (seed, step, draw), Box-Muller without libm
+calls), computed seeds-last in the same scan as the Euler recursion (``_paper_seeds_last``);
+``"threefry"`` is the earlier path, ``jax.random.normal(jax.random.PRNGKey(s), (N+1, q))`` per
+seed, kept to reproduce earlier numbers. The ``sde`` convention always uses threefry keys (diffrax's
+Brownian path takes a JAX key). Either way the same seed gives the same bits whatever the batch,
+chunk or device count.
 """
 
 from __future__ import annotations
@@ -51,6 +57,7 @@ class Scenario(eqx.Module):
         noise: one of "paper", "sde", "none" (module docstring).
         noise_cov: (q, q) covariance of w (q = system.E.shape[1]); noise_sqrt its square root.
         input: u(t), scalar t -> (s,); default zero.
+        generator: "philox" (default) or "threefry" (module docstring).
     """
 
     system: ControlAffineSystem
@@ -61,6 +68,7 @@ class Scenario(eqx.Module):
     noise_cov: Float[Array, "q q"]
     noise_sqrt: Float[Array, "q q"]
     input: Callable = eqx.field(static=True)
+    generator: str = eqx.field(static=True)
 
     def __init__(
         self,
@@ -71,12 +79,16 @@ class Scenario(eqx.Module):
         noise: str = "paper",
         noise_cov=None,
         input: Callable | None = None,
+        generator: str = "philox",
     ):
+        from jaxobs.random import GENERATORS
+
         n, q = system.n_states, system.n_noises
         x0 = jnp.asarray(x0, dtype=jnp.float64)
         check_shape("x0", x0, (n,))
         steps_for(dt, t_final)
         check_choice("noise", noise, NOISE_CONVENTIONS)
+        check_choice("generator", generator, GENERATORS)
         if noise_cov is None:
             noise_cov = np.zeros((q, q)) if noise == "none" else np.eye(q)
         noise_cov = np.atleast_2d(np.asarray(noise_cov, dtype=float))
@@ -92,6 +104,7 @@ class Scenario(eqx.Module):
         self.noise_cov = jnp.asarray(noise_cov)
         self.noise_sqrt = _noise_sqrt(noise_cov)
         self.input = input if input is not None else zero_input(system.n_inputs)
+        self.generator = generator
 
     @property
     def n_steps(self) -> int:
@@ -126,6 +139,7 @@ def paper_scenario(
     variance: float = 0.1,
     system: ControlAffineSystem | None = None,
     input: Callable | None = None,
+    generator: str = "philox",
 ) -> Scenario:
     """The paper's scenario: the two-link arm from x0 = (1,1,1,1), u = 0, dt = 1e-3, T = 15 s.
 
@@ -137,7 +151,7 @@ def paper_scenario(
 
     system = system if system is not None else two_link_arm(noise=noise_maps)
     q = system.n_noises
-    return Scenario(system, x0, dt, t_final, noise, variance * np.eye(q), input)
+    return Scenario(system, x0, dt, t_final, noise, variance * np.eye(q), input, generator)
 
 
 def seed_keys(seeds) -> Array:
@@ -220,6 +234,97 @@ def _simulate_one(scenario: Scenario, key, t, u):
     return x, x @ sys.C.T
 
 
+#: time steps whose noise is drawn in one fused loop before the Euler steps that use it
+NOISE_BLOCK = 64
+
+
+def constant_rows(m) -> tuple:
+    """A small numpy matrix as nested tuples of floats: trace-time constants (zeros skipped)."""
+    return tuple(tuple(float(v) for v in row) for row in np.asarray(m, dtype=float))
+
+
+def rows_times(m: tuple, z) -> list:
+    """Rows of m @ z for a constant matrix m (``constant_rows``) and z (c, S): r arrays (S,),
+    the zero entries skipped (an all-zero row gives zeros)."""
+    out = []
+    for row in m:
+        terms = [v * z[j] if v != 1.0 else z[j] for j, v in enumerate(row) if v != 0.0]
+        out.append(sum(terms[1:], terms[0]) if terms else jnp.zeros_like(z[0]))
+    return out
+
+
+def seeds_last_field(system: ControlAffineSystem, n_seeds: int) -> Callable:
+    """f(x (n, S), u (s,)) -> (n, S): the vector field on seeds-last arrays. On the CPU backend
+    it runs through the EKF's fusion plan (``_batch.staged``: vectorized float64 sin and cos,
+    each transcendental once per seed); elsewhere it is a plain ``vmap``."""
+    vf = jax.vmap(system.vector_field, in_axes=(1, None), out_axes=1)
+    if jax.default_backend() != "cpu":
+        return vf
+    from jaxobs.estimators._batch import staged
+
+    return staged(vf, jax.ShapeDtypeStruct((system.n_states, n_seeds), jnp.float64),
+                  jax.ShapeDtypeStruct((system.n_inputs,), jnp.float64))
+
+
+@eqx.filter_jit
+def _paper_seeds_last(scenario: Scenario, key, maps):
+    """The paper convention with Philox draws: x, y seeds-first (S, N+1, n), (S, N+1, p).
+
+    One scan over blocks of ``NOISE_BLOCK`` steps: the block's draws (one complex (T, S) array per
+    pair, ``jaxobs.random.normal_pairs``), T Euler steps on seeds-last states (n, S),
+    and the block's states and outputs written seeds-first into the result buffers. ``maps`` =
+    (E sqrt(cov), D sqrt(cov), C) as ``constant_rows``, so structural zeros cost nothing.
+    """
+    from jaxobs.random import normal_pairs
+
+    ec, dc, c = maps
+    sys = scenario.system
+    n_seeds = key[0].shape[0]
+    n, p, q = sys.n_states, sys.n_outputs, sys.n_noises
+    n1, dt, T = scenario.n_steps + 1, scenario.dt, NOISE_BLOCK
+    blocks = -(-n1 // T)
+    u = scenario.inputs()
+    u = jnp.concatenate([u, jnp.broadcast_to(u[-1:], (blocks * T - n1, u.shape[1]))])
+    u = u.reshape(blocks, T, -1)
+    field = seeds_last_field(sys, n_seeds)
+    flat_key = tuple(jnp.tile(k, T) for k in key)
+    offsets = jnp.repeat(jnp.arange(T), n_seeds)
+
+    def block(carry, inp):
+        x, xs, ys = carry
+        b, ub = inp
+        pairs = [zp.reshape(T, n_seeds)
+                 for zp in normal_pairs(flat_key, b * T + offsets, -(-q // 2))]
+
+        def euler(x, inp):
+            zp, uk = inp
+            zk = [part(a) for a in zp for part in (jnp.real, jnp.imag)][:q]
+            e = rows_times(ec, zk)
+            f = field(x, uk)
+            x_next = jnp.stack([x[r] + dt * (f[r] + e[r]) for r in range(n)])
+            y = jnp.stack([a + d for a, d in zip(rows_times(c, x), rows_times(dc, zk),
+                                                 strict=True)])
+            return x_next, (x, y)
+
+        x, (xb, yb) = jax.lax.scan(euler, x, (pairs, ub))
+        at = (0, b * T, 0)
+        xs = jax.lax.dynamic_update_slice(xs, jnp.transpose(xb, (2, 0, 1)), at)
+        ys = jax.lax.dynamic_update_slice(ys, jnp.transpose(yb, (2, 0, 1)), at)
+        return (x, xs, ys), None
+
+    x0 = jnp.broadcast_to(scenario.x0[:, None], (n, n_seeds))
+    bufs = (jnp.zeros((n_seeds, blocks * T, n)), jnp.zeros((n_seeds, blocks * T, p)))
+    (_, xs, ys), _ = jax.lax.scan(block, (x0, *bufs), (jnp.arange(blocks), u))
+    return xs[:, :n1], ys[:, :n1]
+
+
+def noise_maps(scenario: Scenario) -> tuple:
+    """(E sqrt(cov), D sqrt(cov), C) of ``scenario`` as ``constant_rows`` (for the fast path)."""
+    sys, chol = scenario.system, np.asarray(scenario.noise_sqrt)
+    return (constant_rows(np.asarray(sys.E) @ chol), constant_rows(np.asarray(sys.D) @ chol),
+            constant_rows(sys.C))
+
+
 @eqx.filter_jit
 def _simulate_batch(scenario: Scenario, keys):
     t = scenario.times
@@ -237,5 +342,10 @@ def simulate(scenario: Scenario, seeds: int | Sequence[int] = 1) -> Trajectory:
     from jaxobs.parallel import shard_seeds
 
     seed_arr = _as_seeds(seeds)
+    if scenario.noise == "paper" and scenario.generator == "philox":
+        from jaxobs.random import seed_key
+
+        x, y = _paper_seeds_last(scenario, shard_seeds(seed_key(seed_arr)), noise_maps(scenario))
+        return Trajectory(scenario.times, x, y, scenario.inputs(), jnp.asarray(seed_arr))
     t, x, y, u = _simulate_batch(scenario, shard_seeds(seed_keys(seed_arr)))
     return Trajectory(t, x, y, u, jnp.asarray(seed_arr))

@@ -4,6 +4,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from jaxobs import JaxobsError, two_link_arm
+from jaxobs.random import normal_block
 from jaxobs.simulate import Scenario, paper_scenario, simulate
 
 
@@ -18,12 +19,15 @@ def test_none_matches_dop853_reference():
     np.testing.assert_array_equal(np.asarray(traj.y[0]), np.asarray(traj.x[0, :, :2]))
 
 
-def test_paper_convention_is_euler_with_noise_on_the_derivative():
-    sc = paper_scenario(t_final=0.05)
+@pytest.mark.parametrize("generator", ["philox", "threefry"])
+def test_paper_convention_is_euler_with_noise_on_the_derivative(generator):
+    sc = paper_scenario(t_final=0.05, generator=generator)
     traj = simulate(sc, 2)
     sys = sc.system
-    key = jax.random.PRNGKey(1)
-    w = np.asarray(jax.random.normal(key, (51, 6))) * np.sqrt(0.1)
+    if generator == "threefry":  # the earlier generator, still selectable
+        w = np.asarray(jax.random.normal(jax.random.PRNGKey(1), (51, 6))) * np.sqrt(0.1)
+    else:
+        w = np.asarray(normal_block([1], 51, 6))[0] * np.sqrt(0.1)
     x = np.array([1.0, 1.0, 1.0, 1.0])
     for k in range(50):
         x = x + 0.001 * (np.asarray(sys.vector_field(x, np.zeros(2))) + w[k, :4])
@@ -31,8 +35,9 @@ def test_paper_convention_is_euler_with_noise_on_the_derivative():
     np.testing.assert_allclose(np.asarray(traj.y[1, 0]), [1.0, 1.0] + w[0, 4:], atol=1e-14)
 
 
-def test_same_seed_same_bits_whatever_the_batch():
-    sc = paper_scenario(t_final=0.2)
+@pytest.mark.parametrize("generator", ["philox", "threefry"])
+def test_same_seed_same_bits_whatever_the_batch(generator):
+    sc = paper_scenario(t_final=0.2, generator=generator)
     a = simulate(sc, 5)
     b = simulate(sc, [3, 4])
     np.testing.assert_array_equal(np.asarray(a.x[3:]), np.asarray(b.x))
@@ -63,6 +68,7 @@ def test_sde_convention_shapes_and_statistics():
         (dict(dt=-1e-3), "dt: expected a positive"),
         (dict(t_final=1.0005), "t_final: expected a whole number"),
         (dict(noise="brownian"), "noise: expected one of"),
+        (dict(generator="mt19937"), "generator: expected one of"),
     ],
 )
 def test_bad_scenarios(kwargs, match):
