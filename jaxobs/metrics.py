@@ -1,13 +1,16 @@
 """Error metrics: the paper's per-state L2-in-time error on a window, RMSE, and seed statistics.
 
 A seed whose truth or estimate holds NaN or inf is *diverged*: it is counted and listed, never
-averaged in.
+averaged in. ``window_weights`` / ``window_errors`` compute the same L2 errors for many windows
+at once as one jitted weighted sum over time (the streamed Monte Carlo path).
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxobs._validation import JaxobsError
@@ -132,3 +135,32 @@ def error_summary(t, x, x_hat, windows=((0.0, 15.0), (5.0, 15.0))) -> dict:
     out["diverged"] = int(bad.sum())
     out["diverged_seeds"] = np.flatnonzero(bad).tolist()
     return out
+
+
+def window_weights(t, windows) -> np.ndarray:
+    """Trapezoid weights (W, N+1) of each window on the grid t: e2 @ weights[w] equals
+    ``np.trapezoid(e2[mask_w], t[mask_w])`` up to the order of the additions."""
+    t = np.asarray(t, dtype=float)
+    out = np.zeros((len(windows), t.shape[0]))
+    for i, w in enumerate(windows):
+        idx = np.flatnonzero(_window_mask(t, w))
+        dt = np.diff(t[idx])
+        out[i, idx[:-1]] += 0.5 * dt
+        out[i, idx[1:]] += 0.5 * dt
+    return out
+
+
+def _window_errors(weights, x, x_hat):
+    e2 = (x - x_hat) ** 2  # (S, M, n)
+    l2 = jnp.sqrt(jnp.einsum("wm,smn->swn", weights, e2, precision="highest"))
+    finite = jnp.all(jnp.isfinite(x), axis=(1, 2)) & jnp.all(jnp.isfinite(x_hat), axis=(1, 2))
+    return l2, ~finite
+
+
+window_errors_jit = jax.jit(_window_errors)
+
+
+def window_errors(weights, x, x_hat):
+    """Per-seed L2 errors (S, W, n) of x - x_hat (S, M, n) under ``window_weights`` (W, M), and
+    the (S,) diverged flags (a non-finite entry in x or x_hat), jitted (on device)."""
+    return window_errors_jit(jnp.asarray(weights), jnp.asarray(x), jnp.asarray(x_hat))

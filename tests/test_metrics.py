@@ -38,3 +38,20 @@ def test_metric_errors():
         l2_error(t, np.zeros((11, 2)), np.zeros((11, 3)))
     with pytest.raises(JaxobsError, match="window"):
         l2_error(t, np.zeros((11, 2)), np.zeros((11, 2)), (2.0, 3.0))
+
+
+def test_window_errors_match_l2_error_and_flag_non_finite_seeds():
+    from jaxobs.metrics import window_errors, window_weights
+
+    t = np.linspace(0.0, 2.0, 201)
+    rng = np.random.default_rng(0)
+    x, x_hat = rng.normal(size=(3, 201, 2)), rng.normal(size=(3, 201, 2))
+    x_hat[2, 7, 1] = np.inf
+    windows = ((0.0, 2.0), (0.5, 1.5))
+    l2, bad = window_errors(window_weights(t, windows), x, x_hat)
+    assert np.asarray(bad).tolist() == [False, False, True]
+    for i, w in enumerate(windows):
+        np.testing.assert_allclose(np.asarray(l2)[:2, i], l2_error(t, x[:2], x_hat[:2], w),
+                                   rtol=1e-13, atol=0)
+    with pytest.raises(JaxobsError, match="window"):
+        window_weights(t, ((3.0, 4.0),))

@@ -1,11 +1,15 @@
 """Run an estimator over many noise seeds of the paper scenario and save the error statistics.
 
     jaxobs montecarlo --estimator {nlpv,ekf,ekf-cd} --seeds N [--dt DT] [--t-final T]
-                      [--noise {paper,sde}] [--design design.json] --out mc.json
+                      [--noise {paper,sde}] [--design design.json] [--save-per-seed FILE]
+                      --out mc.json
 
 The JSON holds estimator, seeds, dt, t_final, noise, windows ({"0-15": {mean, std, median}, ...}:
-per-state L2 errors over seeds), diverged (count), wall_seconds, ns_per_seed_step. Noise maps
-default to the paper's sections: shared (one scalar noise) for nlpv, separate for the EKFs.
+per-state L2 errors over seeds), diverged (count), wall_seconds, ns_per_seed_step. Seeds are
+streamed a chunk at a time (memory bounded by --chunk whatever --seeds); --save-per-seed writes
+the per-seed errors (.npz: seeds, windows, errors (S, W, n), diverged) whole or not at all.
+Noise maps default to the paper's sections: shared (one scalar noise) for nlpv, separate for the
+EKFs.
 Without --design, nlpv runs a Theorem 1 design with every gain entry bounded by 100, computed
 here (``jaxobs.study.montecarlo.default_design``; about 10 s).
 """
@@ -13,6 +17,8 @@ here (``jaxobs.study.montecarlo.default_design``; about 10 s).
 from __future__ import annotations
 
 import sys
+import time
+from pathlib import Path
 
 from jaxobs.commands._common import add_scenario_arguments, check_writable, scenario_from_args
 
@@ -35,25 +41,65 @@ def add_arguments(p):
     p.add_argument("--mhe-dt", type=float, default=0.05,
                    help="mhe: its sample time, a whole multiple of --dt (default 0.05)")
     p.add_argument("--horizon", type=int, default=10, help="mhe: horizon N (default 10)")
+    p.add_argument("--save-per-seed", default=None, metavar="FILE",
+                   help="also write the per-seed errors to this .npz (seeds, windows, errors "
+                        "(S, W, n), diverged)")
     p.add_argument("--out", required=True, help="output JSON file")
 
 
 class _Progress:
-    """A one-line progress bar on stderr, only when stdout is a terminal."""
+    """A one-line progress bar with an ETA on stderr, only when stdout is a terminal; a line
+    while the estimator compiles (``done == 0``)."""
 
     def __init__(self, label: str, enabled: bool):
         self.label, self.enabled = label, enabled
+        self.t0 = time.perf_counter()
+        self.ref = None  # (time, done) after the first chunk: compilation excluded from the rate
 
     def __call__(self, done: int, total: int) -> None:
         if not self.enabled:
             return
+        now = time.perf_counter()
+        if done == 0:
+            sys.stderr.write(f"{self.label}: compiling ...\n")
+            sys.stderr.flush()
+            return
+        eta = ""
+        if self.ref is None:
+            self.ref = (now, done)
+        elif done > self.ref[1]:
+            rate = (now - self.ref[0]) / (done - self.ref[1])
+            eta = f", ETA {_clock(rate * (total - done))}"
         width = 30
         fill = int(width * done / max(total, 1))
         sys.stderr.write(f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] "
-                         f"{done}/{total} seeds")
+                         f"{done}/{total} seeds, {_clock(now - self.t0)}{eta}   ")
         if done >= total:
             sys.stderr.write("\n")
         sys.stderr.flush()
+
+
+def _clock(seconds: float) -> str:
+    s = int(round(seconds))
+    if s >= 3600:
+        return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+    return f"{s // 60}:{s % 60:02d}"
+
+
+def save_per_seed(path, per_seed: dict) -> None:
+    """Write the per-seed errors to ``path`` (.npz) by a rename: whole or not at all."""
+    import os
+
+    import numpy as np
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    try:
+        np.savez(tmp, seeds=per_seed["seeds"], windows=np.asarray(per_seed["windows"]),
+                 errors=per_seed["errors"], diverged=per_seed["diverged"])
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def run(args) -> int:
@@ -62,6 +108,8 @@ def run(args) -> int:
     from jaxobs.study.montecarlo import default_design, montecarlo
 
     out = check_writable(args.out)
+    per_seed_out = (check_writable(args.save_per_seed, "--save-per-seed")
+                    if args.save_per_seed else None)
     if args.chunk < 1:
         raise JaxobsError(f"--chunk: expected at least 1, got {args.chunk}")
     if args.noise_maps is None:
@@ -89,7 +137,10 @@ def run(args) -> int:
                           f"{args.estimator}")
     result = montecarlo(args.estimator, seeds=args.seeds, scenario=scenario, design=design,
                         chunk=args.chunk, progress=_Progress(args.estimator, interactive),
-                        **options)
+                        per_seed=per_seed_out is not None, **options)
+    if per_seed_out is not None:
+        save_per_seed(per_seed_out, result.pop("per_seed"))
+        result["per_seed_file"] = str(per_seed_out)
     if design_source is not None:
         result.setdefault("design", {})["source"] = design_source
     write_json_atomic(out, result)

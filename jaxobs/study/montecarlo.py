@@ -254,6 +254,65 @@ def default_windows(t_final: float) -> tuple[tuple[float, float], ...]:
     return ((0.0, t_final), (5.0, t_final)) if t_final > 5.0 else ((0.0, t_final),)
 
 
+def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chunk: int,
+                progress: Callable[[int, int], None] | None = None, trajectories=(),
+                **options) -> dict[str, Any]:
+    """Per-seed L2 errors of ``estimator`` on the seeds ``seed_ids`` of ``scenario``, streamed.
+
+    Per chunk of ``chunk`` seeds (the last one padded with its last seed, so everything compiles
+    once): simulate the truth, run the estimator, and reduce each window's squared errors on
+    device (``metrics.window_errors``); only (chunk, W, n) errors leave the chunk. Returns
+    {errors (S, W, n), diverged (S,) bool, extra (the estimator's settings), simulate_seconds,
+    estimator_seconds, metrics_seconds, compile_seconds, trajectories {seed: (t_hat, x (M, n),
+    x_hat (M, n))} for the seeds listed in ``trajectories``}. ``progress(done, total)`` is
+    called with done = 0 before the estimator compiles, then after every chunk.
+    """
+    from jaxobs.metrics import window_errors, window_weights
+    from jaxobs.simulate import simulate
+
+    seed_ids = np.asarray(seed_ids, dtype=np.int64)
+    total = len(seed_ids)
+    keep = {int(s) for s in trajectories}
+    errors, bad, kept = [], [], {}
+    sim_s = est_s = met_s = 0.0
+    prepared = weights = idx = None
+    for start in range(0, total, chunk):
+        ids = seed_ids[start:start + chunk]
+        k = len(ids)
+        s0 = time.perf_counter()
+        traj = simulate(scenario, np.concatenate([ids, np.full(chunk - k, ids[-1])]))
+        traj.y.block_until_ready()
+        sim_s += time.perf_counter() - s0
+        if prepared is None:
+            if progress is not None:
+                progress(0, total)
+            prepared = prepare_estimator(estimator, scenario, traj.t, traj.u, design=design,
+                                         chunk=chunk, **options)
+        r0 = time.perf_counter()
+        t_hat, x_hat = prepared.run(traj.y)
+        est_s += time.perf_counter() - r0
+        m0 = time.perf_counter()
+        if weights is None:
+            t_np, t_hat = np.asarray(traj.t), np.asarray(t_hat)
+            idx = np.searchsorted(t_np, t_hat - 1e-12)
+            idx = None if np.array_equal(idx, np.arange(len(t_np))) else jnp.asarray(idx)
+            weights = window_weights(t_hat, windows)
+        x = traj.x if idx is None else traj.x[:, idx]
+        l2, div = window_errors(weights, x, x_hat)
+        errors.append(np.asarray(l2)[:k])
+        bad.append(np.asarray(div)[:k])
+        for i in np.flatnonzero(np.isin(ids, list(keep))):
+            kept[int(ids[i])] = (t_hat, np.asarray(x[i]), np.asarray(x_hat[i]))
+        met_s += time.perf_counter() - m0
+        if progress is not None:
+            progress(start + k, total)
+    extra = dict(prepared.extra)
+    comp_s = extra.pop("compile_seconds", 0.0)
+    return {"errors": np.concatenate(errors), "diverged": np.concatenate(bad), "extra": extra,
+            "simulate_seconds": sim_s, "estimator_seconds": est_s, "metrics_seconds": met_s,
+            "compile_seconds": comp_s, "trajectories": kept}
+
+
 def montecarlo(
     estimator: str,
     *,
@@ -268,19 +327,24 @@ def montecarlo(
     windows=None,
     chunk: int = DEFAULT_CHUNK,
     progress: Callable[[int, int], None] | None = None,
+    per_seed: bool = False,
+    trajectories=(),
     **options,
 ) -> dict[str, Any]:
     """Simulate ``seeds`` seeds, run ``estimator`` on them, and summarize: the JSON fields.
 
     The scenario is ``scenario`` or ``paper_scenario(noise, dt, t_final, noise_maps, variance)``
     with noise maps "shared" for nlpv (the paper's NLPV section) and "separate" otherwise (its
-    EKF section) unless given. Seeds are simulated and estimated ``chunk`` at a time (memory and
-    progress; the numbers do not depend on it). Returns {estimator, seeds, dt, t_final, noise,
-    noise_maps, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
-    wall_seconds, ns_per_seed_step (estimator time only, compilation excluded), ...}.
+    EKF section) unless given. Seeds are simulated, estimated and reduced to per-seed errors
+    ``chunk`` at a time (``seed_errors``: memory bounded by the chunk, whatever the seed count;
+    the numbers do not depend on it). Returns {estimator, seeds, dt, t_final, noise, noise_maps,
+    generator, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
+    wall_seconds, ns_per_seed_step (estimator time only, compilation excluded), ...}; with
+    ``per_seed`` also "per_seed": {seeds (S,), windows [labels], errors (S, W, n), diverged (S,)}
+    (numpy, not JSON), and with ``trajectories`` (seed ids) "trajectories" from ``seed_errors``.
     """
-    from jaxobs.metrics import error_summary, seed_statistics, window_label
-    from jaxobs.simulate import paper_scenario, simulate
+    from jaxobs.metrics import seed_statistics, window_label
+    from jaxobs.simulate import paper_scenario
 
     w0 = time.perf_counter()
     check_choice("estimator", estimator, tuple(ESTIMATORS))
@@ -296,43 +360,14 @@ def montecarlo(
     n_steps = steps_for(scenario.dt, scenario.t_final)
     windows = default_windows(scenario.t_final) if windows is None else tuple(windows)
     labels = [window_label(w) for w in windows]
-    per_seed = {lab: [] for lab in labels}
-    bad = []
-    sim_s = est_s = 0.0
     chunk = min(int(chunk), int(seeds))
-    prepared = None
-    for start in range(0, seeds, chunk):
-        ids = np.arange(start, min(start + chunk, seeds))
-        s0 = time.perf_counter()
-        # the last chunk is padded with its last seed so the simulation compiles once
-        padded = np.concatenate([ids, np.full(chunk - len(ids), ids[-1])])
-        traj = simulate(scenario, padded)
-        k = len(ids)
-        traj = traj._replace(x=traj.x[:k], y=traj.y[:k], seeds=traj.seeds[:k])
-        traj.x.block_until_ready()
-        sim_s += time.perf_counter() - s0
-        if prepared is None:
-            prepared = prepare_estimator(estimator, scenario, traj.t, traj.u, design=design,
-                                         chunk=chunk, **options)
-        r0 = time.perf_counter()
-        t_hat, x_hat = prepared.run(traj.y)
-        est_s += time.perf_counter() - r0
-        idx = np.searchsorted(np.asarray(traj.t), np.asarray(t_hat) - 1e-12)
-        summary = error_summary(np.asarray(t_hat), np.asarray(traj.x)[:, idx], x_hat, windows)
-        for lab in labels:
-            per_seed[lab].append(np.asarray(summary["per_seed"][lab]))
-        bad.append(np.isin(np.arange(len(ids)), summary["diverged_seeds"]))
-        if progress is not None:
-            progress(int(ids[-1]) + 1, int(seeds))
-    extra = dict(prepared.extra)
-    comp_s = extra.pop("compile_seconds", 0.0)
-    diverged = np.concatenate(bad)
-    out_windows = {}
-    for lab in labels:
-        errs = np.concatenate(per_seed[lab])
-        out_windows[lab] = seed_statistics(errs, diverged).to_json()
-    steps_run = seeds * n_steps
-    return {
+    run = seed_errors(estimator, scenario, np.arange(int(seeds)), windows, design=design,
+                      chunk=chunk, progress=progress, trajectories=trajectories, **options)
+    errors, diverged = run["errors"], run["diverged"]
+    out_windows = {lab: seed_statistics(errors[:, i], diverged).to_json()
+                   for i, lab in enumerate(labels)}
+    est_s = run["estimator_seconds"]
+    result = {
         "estimator": estimator,
         "seeds": int(seeds),
         "dt": scenario.dt,
@@ -340,18 +375,26 @@ def montecarlo(
         "noise": scenario.noise,
         "noise_maps": "shared" if scenario.system.n_noises == 1 else "separate",
         "variance": float(np.asarray(scenario.noise_cov).max()),
+        "generator": "threefry" if scenario.noise == "sde" else scenario.generator,
         "windows": out_windows,
         "diverged": int(diverged.sum()),
         "diverged_seeds": np.flatnonzero(diverged).tolist(),
         "wall_seconds": time.perf_counter() - w0,
-        "ns_per_seed_step": est_s / steps_run * 1e9,
+        "ns_per_seed_step": est_s / (seeds * n_steps) * 1e9,
         "estimator_seconds": est_s,
-        "compile_seconds": comp_s,
-        "simulate_seconds": sim_s,
+        "compile_seconds": run["compile_seconds"],
+        "simulate_seconds": run["simulate_seconds"],
+        "metrics_seconds": run["metrics_seconds"],
         "chunk": chunk,
         "state_names": list(scenario.system.state_names),
-        **extra,
+        **run["extra"],
     }
+    if per_seed:
+        result["per_seed"] = {"seeds": np.arange(int(seeds)), "windows": labels,
+                              "errors": errors, "diverged": diverged}
+    if trajectories:
+        result["trajectories"] = run["trajectories"]
+    return result
 
 
 # ------------------------------------------------------------------ UKF, iterated EKF, MHE

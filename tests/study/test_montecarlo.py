@@ -84,11 +84,19 @@ def test_registry_takes_new_estimators():
 
 def test_cli_writes_the_json(tmp_path, capsys):
     out = tmp_path / "mc.json"
-    rc = main(["montecarlo", "--estimator", "ekf", "--seeds", "2", "--t-final", "1",
-               "--out", str(out)])
+    per_seed = tmp_path / "per_seed.npz"
+    rc = main(["montecarlo", "--estimator", "ekf", "--seeds", "3", "--t-final", "1",
+               "--chunk", "2", "--save-per-seed", str(per_seed), "--out", str(out)])
     assert rc == 0
     data = json.loads(out.read_text())
-    assert data["seeds"] == 2 and data["noise"] == "paper" and list(data["windows"]) == ["0-1"]
+    assert data["seeds"] == 3 and data["noise"] == "paper" and list(data["windows"]) == ["0-1"]
+    saved = np.load(per_seed)
+    assert saved["errors"].shape == (3, 1, 4) and saved["seeds"].tolist() == [0, 1, 2]
+    assert saved["windows"].tolist() == ["0-1"] and not saved["diverged"].any()
+    np.testing.assert_allclose(np.median(saved["errors"][:, 0], axis=0),
+                               data["windows"]["0-1"]["median"], rtol=1e-15)
+    assert [p.name for p in tmp_path.iterdir()].count("per_seed.npz") == 1
+    assert not [p for p in tmp_path.iterdir() if "tmp" in p.name]
     assert "\r" not in capsys.readouterr().err  # no progress bar off a terminal
 
 
@@ -108,3 +116,43 @@ def test_cli_nlpv_with_a_design_file_and_bad_input(tmp_path, capsys):
     assert main(["montecarlo", "--estimator", "ekf", "--seeds", "0", "--out", str(out)]) == 2
     assert main(["montecarlo", "--estimator", "ekf", "--noise", "none", "--out",
                  str(out)]) == 2
+
+
+def test_streamed_statistics_equal_the_whole_batch_path():
+    sc = paper_scenario(t_final=6.0)
+    res = MC.montecarlo("ekf", seeds=5, scenario=sc, chunk=2, per_seed=True, trajectories=[3])
+    tr = simulate(sc, 5)
+    t_hat, x_hat, _ = MC.run_estimator_on_truth("ekf", sc, tr.t, tr.y, tr.u)
+    ref = error_summary(t_hat, np.asarray(tr.x), x_hat, windows=((0.0, 6.0), (5.0, 6.0)))
+    assert res["per_seed"]["windows"] == ["0-6", "5-6"] and res["generator"] == "philox"
+    for i, w in enumerate(res["per_seed"]["windows"]):
+        np.testing.assert_allclose(res["per_seed"]["errors"][:, i], ref["per_seed"][w],
+                                   rtol=1e-12, atol=0)
+        for stat in ("mean", "std", "median"):
+            np.testing.assert_allclose(res["windows"][w][stat], ref["windows"][w][stat],
+                                       rtol=1e-12, atol=0)
+    t3, x3, xh3 = res["trajectories"][3]
+    np.testing.assert_array_equal(x3, np.asarray(tr.x[3]))
+    np.testing.assert_allclose(xh3, x_hat[3], rtol=1e-12, atol=1e-12)
+
+
+def test_streamed_errors_on_an_estimator_with_a_coarser_grid():
+    def prepare(scenario, t, u, *, design=None, study=None, chunk=1):
+        def run(y):  # every 10th sample: the angles measured, the velocities 0
+            y = np.asarray(y)[:, ::10]
+            return np.asarray(t)[::10], np.concatenate([y, np.zeros_like(y)], axis=-1)
+
+        return MC.Prepared(run, {})
+
+    MC.register_estimator("coarse-test", prepare)
+    try:
+        sc = paper_scenario(t_final=1.0)
+        res = MC.montecarlo("coarse-test", seeds=3, scenario=sc, chunk=2, per_seed=True)
+    finally:
+        del MC.ESTIMATORS["coarse-test"]
+    tr = simulate(sc, 3)
+    y = np.asarray(tr.y)[:, ::10]
+    ref = error_summary(np.asarray(tr.t)[::10], np.asarray(tr.x)[:, ::10],
+                        np.concatenate([y, np.zeros_like(y)], axis=-1), windows=((0.0, 1.0),))
+    np.testing.assert_allclose(res["per_seed"]["errors"][:, 0], ref["per_seed"]["0-1"],
+                               rtol=1e-12, atol=0)
