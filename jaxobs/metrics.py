@@ -152,9 +152,9 @@ def window_weights(t, windows) -> np.ndarray:
 
 def _window_errors(weights, x, x_hat):
     e2 = (x - x_hat) ** 2  # (S, M, n)
-    l2 = jnp.sqrt(jnp.einsum("wm,smn->swn", weights, e2, precision="highest"))
-    finite = jnp.all(jnp.isfinite(x), axis=(1, 2)) & jnp.all(jnp.isfinite(x_hat), axis=(1, 2))
-    return l2, ~finite
+    sums = [jnp.einsum("smn,m->sn", e2, w, precision="highest") for w in weights]
+    total = jnp.sum(e2, axis=(1, 2))  # non-finite iff some x or x_hat entry is (or e2 overflows)
+    return jnp.sqrt(jnp.stack(sums, axis=1)), ~jnp.isfinite(total)
 
 
 window_errors_jit = jax.jit(_window_errors)
@@ -162,5 +162,6 @@ window_errors_jit = jax.jit(_window_errors)
 
 def window_errors(weights, x, x_hat):
     """Per-seed L2 errors (S, W, n) of x - x_hat (S, M, n) under ``window_weights`` (W, M), and
-    the (S,) diverged flags (a non-finite entry in x or x_hat), jitted (on device)."""
-    return window_errors_jit(jnp.asarray(weights), jnp.asarray(x), jnp.asarray(x_hat))
+    the (S,) diverged flags (a non-finite entry in x or x_hat, or squared errors that overflow),
+    jitted: device arrays stay on their device and only the small results leave it."""
+    return window_errors_jit(weights, x, x_hat)

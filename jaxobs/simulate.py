@@ -281,7 +281,8 @@ def _paper_seeds_last(scenario: Scenario, key, maps):
     sys = scenario.system
     n_seeds = key[0].shape[0]
     n, p, q = sys.n_states, sys.n_outputs, sys.n_noises
-    n1, dt, T = scenario.n_steps + 1, scenario.dt, NOISE_BLOCK
+    n1, dt = scenario.n_steps + 1, scenario.dt
+    T = min(NOISE_BLOCK, n1)
     blocks = -(-n1 // T)
     u = scenario.inputs()
     u = jnp.concatenate([u, jnp.broadcast_to(u[-1:], (blocks * T - n1, u.shape[1]))])
@@ -307,15 +308,26 @@ def _paper_seeds_last(scenario: Scenario, key, maps):
             return x_next, (x, y)
 
         x, (xb, yb) = jax.lax.scan(euler, x, (pairs, ub))
-        at = (0, b * T, 0)
-        xs = jax.lax.dynamic_update_slice(xs, jnp.transpose(xb, (2, 0, 1)), at)
-        ys = jax.lax.dynamic_update_slice(ys, jnp.transpose(yb, (2, 0, 1)), at)
+        start = jnp.minimum(b * T, n1 - T)
+        xs, ys = (_write_block(buf, jnp.transpose(blk, (2, 0, 1)), start, b * T - start)
+                  for buf, blk in ((xs, xb), (ys, yb)))
         return (x, xs, ys), None
 
     x0 = jnp.broadcast_to(scenario.x0[:, None], (n, n_seeds))
-    bufs = (jnp.zeros((n_seeds, blocks * T, n)), jnp.zeros((n_seeds, blocks * T, p)))
+    bufs = (jnp.zeros((n_seeds, n1, n)), jnp.zeros((n_seeds, n1, p)))
     (_, xs, ys), _ = jax.lax.scan(block, (x0, *bufs), (jnp.arange(blocks), u))
-    return xs[:, :n1], ys[:, :n1]
+    return xs, ys
+
+
+def _write_block(buf, block, start, shift):
+    """Write ``block`` (S, T, .), steps b*T.., into ``buf`` (S, N+1, .) at ``start`` = b*T -
+    ``shift`` (clamped so the block fits; ``shift`` > 0 only for the last block): the block is
+    rolled by ``shift`` and the ``shift`` rows before b*T keep what ``buf`` holds."""
+    size = block.shape[1]
+    old = jax.lax.dynamic_slice_in_dim(buf, start, size, axis=1)
+    rolled = jnp.roll(block, shift, axis=1)
+    keep = (jnp.arange(size) < shift)[None, :, None]
+    return jax.lax.dynamic_update_slice_in_dim(buf, jnp.where(keep, old, rolled), start, axis=1)
 
 
 def noise_maps(scenario: Scenario) -> tuple:

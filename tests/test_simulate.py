@@ -21,18 +21,21 @@ def test_none_matches_dop853_reference():
 
 @pytest.mark.parametrize("generator", ["philox", "threefry"])
 def test_paper_convention_is_euler_with_noise_on_the_derivative(generator):
-    sc = paper_scenario(t_final=0.05, generator=generator)
+    # 71 samples: one block of 64 steps and a last, partial one (the philox path)
+    sc = paper_scenario(t_final=0.07, generator=generator)
     traj = simulate(sc, 2)
     sys = sc.system
     if generator == "threefry":  # the earlier generator, still selectable
-        w = np.asarray(jax.random.normal(jax.random.PRNGKey(1), (51, 6))) * np.sqrt(0.1)
+        w = np.asarray(jax.random.normal(jax.random.PRNGKey(1), (71, 6))) * np.sqrt(0.1)
     else:
-        w = np.asarray(normal_block([1], 51, 6))[0] * np.sqrt(0.1)
-    x = np.array([1.0, 1.0, 1.0, 1.0])
-    for k in range(50):
-        x = x + 0.001 * (np.asarray(sys.vector_field(x, np.zeros(2))) + w[k, :4])
-    np.testing.assert_allclose(np.asarray(traj.x[1, -1]), x, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(np.asarray(traj.y[1, 0]), [1.0, 1.0] + w[0, 4:], atol=1e-14)
+        w = np.asarray(normal_block([1], 71, 6))[0] * np.sqrt(0.1)
+    xs = [np.array([1.0, 1.0, 1.0, 1.0])]
+    for k in range(70):
+        xs.append(xs[-1] + 0.001 * (np.asarray(sys.vector_field(xs[-1], np.zeros(2)))
+                                    + w[k, :4]))
+    np.testing.assert_allclose(np.asarray(traj.x[1]), np.array(xs), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(traj.y[1]), np.array(xs)[:, :2] + w[:, 4:],
+                               rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("generator", ["philox", "threefry"])

@@ -54,3 +54,15 @@ def check_writable(path: str | os.PathLike, what: str = "--out") -> Path:
     except OSError as exc:
         raise JaxobsError(f"{what}: cannot create directory {str(parent)!r}: {exc}") from None
     return path
+
+
+def check_trajectories_fit(scenario, seeds: int) -> None:
+    """Refuse, before any work, a run that must hold every seed's trajectory (x and y) when it
+    does not fit in memory: one line naming --seeds, the bytes needed and those available."""
+    from jaxobs.memory import check_fits, trajectory_bytes
+
+    sys = scenario.system
+    need = trajectory_bytes(seeds, scenario.n_steps + 1, sys.n_states + sys.n_outputs)
+    steps = scenario.n_steps
+    check_fits(need, "--seeds", seeds, f"hold {seeds} trajectories of {steps} steps",
+               "use fewer --seeds or a shorter --t-final (`jaxobs montecarlo` streams its seeds)")

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import json
 
-from jaxobs.commands._common import add_scenario_arguments, check_writable, scenario_from_args
+from jaxobs.commands._common import (
+    add_scenario_arguments,
+    check_trajectories_fit,
+    check_writable,
+    scenario_from_args,
+)
 
 
 def add_arguments(p):
@@ -30,7 +35,9 @@ def run(args) -> int:
     from jaxobs.design.io import write_json_atomic
 
     out = check_writable(args.out) if args.out else None
-    bounds = compute_bounds(scenario_from_args(args), args.seeds, args.margin)
+    scenario = scenario_from_args(args)
+    check_trajectories_fit(scenario, args.seeds)
+    bounds = compute_bounds(scenario, args.seeds, args.margin)
     data = {k: [lo, hi] for k, (lo, hi) in bounds.items()}
     print(json.dumps(data, indent=1))
     if out is not None:

@@ -105,7 +105,7 @@ def save_per_seed(path, per_seed: dict) -> None:
 def run(args) -> int:
     from jaxobs._validation import JaxobsError
     from jaxobs.design.io import load_design, write_json_atomic
-    from jaxobs.study.montecarlo import default_design, montecarlo
+    from jaxobs.study.montecarlo import check_size, default_design, default_windows, montecarlo
 
     out = check_writable(args.out)
     per_seed_out = (check_writable(args.save_per_seed, "--save-per-seed")
@@ -115,6 +115,9 @@ def run(args) -> int:
     if args.noise_maps is None:
         args.noise_maps = "shared" if args.estimator == "nlpv" else "separate"
     scenario = scenario_from_args(args, noise_choices=("paper", "sde"))
+    check_size(scenario, args.seeds, args.chunk, len(default_windows(scenario.t_final)),
+               names={"seeds": "--seeds", "chunk": "--chunk", "t_final": "--t-final"},
+               warn=lambda msg: print(f"warning: {msg}", file=sys.stderr, flush=True))
     interactive = sys.stdout.isatty()
     design, design_source = None, None
     if args.design is not None:

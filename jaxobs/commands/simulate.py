@@ -6,7 +6,12 @@ import time
 
 import numpy as np
 
-from jaxobs.commands._common import add_scenario_arguments, check_writable, scenario_from_args
+from jaxobs.commands._common import (
+    add_scenario_arguments,
+    check_trajectories_fit,
+    check_writable,
+    scenario_from_args,
+)
 
 
 def add_arguments(p):
@@ -19,6 +24,7 @@ def run(args) -> int:
 
     out = check_writable(args.out)
     scenario = scenario_from_args(args)
+    check_trajectories_fit(scenario, args.seeds)
     t0 = time.perf_counter()
     traj = simulate(scenario, args.seeds)
     traj.x.block_until_ready()

@@ -36,8 +36,9 @@ DEFAULT_CHUNK = 500
 
 
 class Prepared(NamedTuple):
-    """A built estimator: ``run(y (S, N+1, p)) -> (t_hat (M,), x_hat (S, M, n) numpy)`` and the
-    settings to record in ``extra`` (``compile_seconds`` included where it applies)."""
+    """A built estimator: ``run(y (S, N+1, p)) -> (t_hat (M,), x_hat (S, M, n))`` (numpy or a
+    device array) and the settings to record in ``extra`` (``compile_seconds`` where it
+    applies)."""
 
     run: Callable
     extra: dict
@@ -95,7 +96,8 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int):
         if k < chunk:
             y = jnp.concatenate([y, jnp.broadcast_to(y[-1:], (chunk - k,) + y.shape[1:])])
         y = y if sharding is None else jax.device_put(y, sharding)
-        return np.asarray(jax.block_until_ready(compiled(y, t, u_arg)))[:k]
+        x_hat = jax.block_until_ready(compiled(y, t, u_arg))
+        return x_hat if k == chunk else x_hat[:k]
 
     return run, seconds
 
@@ -302,7 +304,7 @@ def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chu
         errors.append(np.asarray(l2)[:k])
         bad.append(np.asarray(div)[:k])
         for i in np.flatnonzero(np.isin(ids, list(keep))):
-            kept[int(ids[i])] = (t_hat, np.asarray(x[i]), np.asarray(x_hat[i]))
+            kept[int(ids[i])] = (np.asarray(t_hat), np.asarray(x[i]), np.asarray(x_hat[i]))
         met_s += time.perf_counter() - m0
         if progress is not None:
             progress(start + k, total)
@@ -311,6 +313,46 @@ def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chu
     return {"errors": np.concatenate(errors), "diverged": np.concatenate(bad), "extra": extra,
             "simulate_seconds": sim_s, "estimator_seconds": est_s, "metrics_seconds": met_s,
             "compile_seconds": comp_s, "trajectories": kept}
+
+
+#: a rough cost for the time estimate of ``check_size`` (the EKF's streamed run, truth
+#: included, on one CPU core), ns per seed-step
+NS_PER_SEED_STEP_GUESS = 300.0
+#: runs longer than this get a warning with their estimated time
+WARN_SECONDS = 3600.0
+
+
+def chunk_bytes(scenario, chunk: int) -> int:
+    """Working set of one chunk of the streamed run: the truth (x, y) and the scan's block
+    buffers, the estimate x_hat and its copy, all (chunk, N+1, .) float64."""
+    from jaxobs.memory import trajectory_bytes
+
+    n, p = scenario.system.n_states, scenario.system.n_outputs
+    return trajectory_bytes(chunk, scenario.n_steps + 1, 2 * (n + p) + 2 * n, copies=1)
+
+
+def check_size(scenario, seeds: int, chunk: int, n_windows: int, *, names=None,
+               warn: Callable[[str], None] | None = None) -> None:
+    """Refuse before any work a run whose chunk or per-seed errors do not fit in memory (one
+    line naming the argument: ``names`` maps "seeds", "chunk", "t_final" to what the user typed,
+    e.g. CLI flags), and ``warn`` (a message) when it would take more than ``WARN_SECONDS``."""
+    from jaxobs.memory import check_fits
+
+    names = {"seeds": "seeds", "chunk": "chunk", "t_final": "t_final", **(names or {})}
+    n = scenario.system.n_states
+    chunk = min(int(chunk), int(seeds))
+    steps = scenario.n_steps
+    check_fits(chunk_bytes(scenario, 1), names["t_final"], scenario.t_final,
+               f"hold even one seed's trajectory of {steps} steps")
+    check_fits(chunk_bytes(scenario, chunk), names["chunk"], chunk,
+               f"hold a chunk of {chunk} seeds x {steps} steps",
+               f"use a smaller {names['chunk']}")
+    check_fits(int(seeds) * (n_windows * n * 8 + 1), names["seeds"], seeds,
+               f"keep {n_windows} x {n} errors per seed")
+    seconds = int(seeds) * steps * NS_PER_SEED_STEP_GUESS * 1e-9
+    if warn is not None and seconds > WARN_SECONDS:
+        warn(f"{seeds} seeds x {steps} steps = {seeds * steps:.3g} seed-steps: about "
+             f"{seconds / 3600:.3g} hours at ~{NS_PER_SEED_STEP_GUESS:.0f} ns per seed-step")
 
 
 def montecarlo(
@@ -361,6 +403,7 @@ def montecarlo(
     windows = default_windows(scenario.t_final) if windows is None else tuple(windows)
     labels = [window_label(w) for w in windows]
     chunk = min(int(chunk), int(seeds))
+    check_size(scenario, seeds, chunk, len(windows))
     run = seed_errors(estimator, scenario, np.arange(int(seeds)), windows, design=design,
                       chunk=chunk, progress=progress, trajectories=trajectories, **options)
     errors, diverged = run["errors"], run["diverged"]

@@ -1,0 +1,63 @@
+"""Memory known before work: what a run will hold, what the machine has, and a one-line refusal.
+
+    need = trajectory_bytes(n_seeds, n_steps + 1, n + p)        # truth x and y of every seed
+    check_fits(need, "--seeds", seeds, "hold the trajectories")  # JaxobsError when it does not fit
+
+``available_bytes()`` is the memory a new allocation can get: on the CPU backend MemAvailable of
+/proc/meminfo (or ``os.sysconf``'s available pages), on an accelerator its free device memory
+(``memory_stats``). The estimates count every full-size copy a run makes (``COPIES``), so they
+are upper bounds of the working set, not of the process's whole resident size.
+"""
+
+from __future__ import annotations
+
+import os
+
+from jaxobs._validation import JaxobsError
+
+#: full-size copies of a trajectory while it is simulated and saved: the scan's block buffers,
+#: the result, and the host copy written to disk
+COPIES = 3
+#: bytes per float64
+F64 = 8
+
+
+def available_bytes() -> int:
+    """Memory available for new arrays on the default device, in bytes."""
+    import jax
+
+    dev = jax.devices()[0]
+    if dev.platform != "cpu":
+        stats = dev.memory_stats() or {}
+        if "bytes_limit" in stats:
+            return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def trajectory_bytes(n_seeds: int, n_samples: int, width: int, copies: int = COPIES) -> int:
+    """Bytes to hold ``copies`` float64 arrays (n_seeds, n_samples, width)."""
+    return int(n_seeds) * int(n_samples) * int(width) * F64 * copies
+
+
+def human(n_bytes: float) -> str:
+    """1.2 GB, 340 MB, ... (decimal units)."""
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n_bytes >= size:
+            return f"{n_bytes / size:.1f} {unit}"
+    return f"{int(n_bytes)} B"
+
+
+def check_fits(need: int, name: str, value, what: str, hint: str = "") -> None:
+    """Refuse (``JaxobsError``, one line naming ``name`` = ``value``) when ``need`` bytes exceed
+    the available memory."""
+    have = available_bytes()
+    if need > have:
+        raise JaxobsError(f"{name}: {value} needs about {human(need)} of memory to {what}; "
+                          f"{human(have)} available" + (f"; {hint}" if hint else ""))
