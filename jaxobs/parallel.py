@@ -4,15 +4,21 @@ Seeds are independent, so a batch (S, ...) is split along its first axis over a 
 named ``"seeds"``; ``jit`` then runs each device's share of a vmapped computation and the numbers
 do not depend on the device count. On one device these functions are the identity.
 
-Multi-host (a cluster): start every process with ``jax.distributed.initialize()`` (coordinator
-address, process count and id from the cluster's environment, e.g. SLURM), let each process
-simulate its own seeds ``seeds[jax.process_index()::jax.process_count()]`` and combine the per-seed
-errors (they are tiny: S x n floats) with ``jax.experimental.multihost_utils.process_allgather``
-before computing statistics; ``seed_mesh(jax.devices())`` spans all hosts' devices for arrays
-built with ``jax.make_array_from_process_local_data``.
+Across processes (hosts, or several processes on one host): ``initialize`` starts
+``jax.distributed`` from explicit flags (coordinator, process count and id) or from a cluster's
+environment (SLURM, Open MPI, ...: ``jax.distributed.initialize``'s own detection). The Monte Carlo
+driver then gives process i the chunks of seeds i, i+P, i+2P, ... (``process_chunks``: each chunk
+holds exactly the seeds it holds in a one-process run, so every number is the same bit for bit),
+and ``gather_chunks`` collects the per-seed errors (S x windows x n floats) on every process with
+``multihost_utils.process_allgather``; process 0 writes the results. On the CPU backend the
+collectives go through gloo (``jax_cpu_collectives_implementation``); on GPU that setting is left
+alone (NCCL). See docs/distributed.md for a SLURM and a multi-GPU launch.
 """
 
 from __future__ import annotations
+
+import importlib.util
+import os
 
 import jax
 import numpy as np
@@ -57,3 +63,92 @@ def seed_sharding(n_seeds: int, mesh: Mesh | None = None) -> NamedSharding | Non
 
 def device_count() -> int:
     return jax.local_device_count()
+
+
+#: environment variables that say this process is one task of a multi-process job
+_CLUSTER_SIZES = ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "PMI_SIZE")
+
+
+def cluster_detected() -> bool:
+    """Whether the environment describes a multi-process job (SLURM, Open MPI, MPICH with more
+    than one task) or names a JAX coordinator (JAX_COORDINATOR_ADDRESS)."""
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        return True
+    return any(int(os.environ.get(v, "1") or 1) > 1 for v in _CLUSTER_SIZES)
+
+
+def _cpu_platform() -> bool:
+    """Whether JAX will run on the CPU: JAX_PLATFORMS / jax_platforms name cpu first, or no GPU
+    or TPU plugin is installed. Decided without starting a backend (initialize must come first)."""
+    platforms = os.environ.get("JAX_PLATFORMS") or jax.config.jax_platforms or ""
+    if platforms:
+        return platforms.split(",")[0].strip() == "cpu"
+    plugins = ("jax_cuda12_plugin", "jax_cuda13_plugin", "jax_rocm60_plugin", "libtpu")
+    return not any(importlib.util.find_spec(m) for m in plugins)
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None,
+               process_id: int | None = None) -> bool:
+    """Start ``jax.distributed`` before any JAX computation; True when running as several
+    processes. With ``coordinator`` ("HOST:PORT"), ``num_processes`` and ``process_id`` given,
+    those are used; with none given, the cluster's environment (``cluster_detected``) through
+    ``jax.distributed.initialize``'s detection, or nothing at all (one process)."""
+    from jaxobs._validation import JaxobsError
+
+    given = [v is not None for v in (coordinator, num_processes, process_id)]
+    if any(given) and not all(given):
+        raise JaxobsError("--coordinator, --num-processes, --process-id: give all three or none "
+                          f"(got coordinator={coordinator!r}, num-processes={num_processes!r}, "
+                          f"process-id={process_id!r})")
+    if all(given):
+        if num_processes < 1 or not 0 <= process_id < num_processes:
+            raise JaxobsError(f"--process-id: expected 0..{num_processes - 1} for "
+                              f"--num-processes {num_processes}, got {process_id}")
+        host, _, port = coordinator.rpartition(":")
+        if not host or not port.isdigit():
+            raise JaxobsError(f"--coordinator: expected HOST:PORT, got {coordinator!r}")
+        if num_processes == 1:
+            return False
+    elif not cluster_detected():
+        return False
+    if _cpu_platform():  # CPU collectives across processes need gloo; GPUs use NCCL
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if all(given):
+        jax.distributed.initialize(coordinator, num_processes, process_id)
+    else:
+        jax.distributed.initialize()
+    return jax.process_count() > 1
+
+
+def process_chunks(n_chunks: int) -> list[int]:
+    """The chunk indices this process runs: i, i+P, i+2P, ... (all of them in one process)."""
+    return list(range(jax.process_index(), n_chunks, jax.process_count()))
+
+
+def gather_chunks(local: list[np.ndarray], n_chunks: int, tail: tuple = (),
+                  dtype=np.float64) -> np.ndarray:
+    """Every process's chunk results, in chunk order, on every process.
+
+    ``local[j]`` is the result of chunk ``process_chunks(n_chunks)[j]``: arrays (k, ...) with
+    k = the chunk size (the last chunk may be shorter). Returns the concatenation over all
+    chunks, (S, ...), as numpy; in one process simply ``np.concatenate(local)``. ``tail`` and
+    ``dtype``: the trailing shape and dtype of the results (a process may hold no chunk).
+    """
+    if jax.process_count() == 1:
+        return np.concatenate(local)
+    from jax.experimental import multihost_utils
+
+    procs = jax.process_count()
+    size = max((a.shape[0] for a in local), default=0)
+    size = int(np.max(multihost_utils.process_allgather(np.int64(size))))
+    per_proc = -(-n_chunks // procs)
+    buf = np.zeros((per_proc, size, *tail), dtype=dtype)
+    lengths = np.zeros(per_proc, dtype=np.int64)
+    for j, a in enumerate(local):
+        buf[j, :a.shape[0]] = a
+        lengths[j] = a.shape[0]
+    all_buf = np.asarray(multihost_utils.process_allgather(buf))  # (P, per_proc, size, ...)
+    all_len = np.asarray(multihost_utils.process_allgather(lengths))
+    parts = [all_buf[c % procs, c // procs, :all_len[c % procs, c // procs]]
+             for c in range(n_chunks)]
+    return np.concatenate(parts)

@@ -44,6 +44,14 @@ def add_arguments(p):
     p.add_argument("--save-per-seed", default=None, metavar="FILE",
                    help="also write the per-seed errors to this .npz (seeds, windows, errors "
                         "(S, W, n), diverged)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="run as one of several processes (jax.distributed): the address of "
+                        "process 0; with --num-processes and --process-id. Without them a "
+                        "cluster's environment (SLURM, Open MPI) is detected")
+    p.add_argument("--num-processes", type=int, default=None, metavar="N",
+                   help="number of processes (with --coordinator)")
+    p.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process's index 0..N-1 (with --coordinator); process 0 writes")
     p.add_argument("--out", required=True, help="output JSON file")
 
 
@@ -105,8 +113,11 @@ def save_per_seed(path, per_seed: dict) -> None:
 def run(args) -> int:
     from jaxobs._validation import JaxobsError
     from jaxobs.design.io import load_design, write_json_atomic
+    from jaxobs.parallel import initialize
     from jaxobs.study.montecarlo import check_size, default_design, default_windows, montecarlo
 
+    # before any JAX computation: jax.distributed must start before the backends
+    distributed = initialize(args.coordinator, args.num_processes, args.process_id)
     out = check_writable(args.out)
     per_seed_out = (check_writable(args.save_per_seed, "--save-per-seed")
                     if args.save_per_seed else None)
@@ -118,7 +129,10 @@ def run(args) -> int:
     check_size(scenario, args.seeds, args.chunk, len(default_windows(scenario.t_final)),
                names={"seeds": "--seeds", "chunk": "--chunk", "t_final": "--t-final"},
                warn=lambda msg: print(f"warning: {msg}", file=sys.stderr, flush=True))
-    interactive = sys.stdout.isatty()
+    import jax
+
+    writer = not distributed or jax.process_index() == 0
+    interactive = sys.stdout.isatty() and writer
     design, design_source = None, None
     if args.design is not None:
         if args.estimator != "nlpv":
@@ -141,6 +155,8 @@ def run(args) -> int:
     result = montecarlo(args.estimator, seeds=args.seeds, scenario=scenario, design=design,
                         chunk=args.chunk, progress=_Progress(args.estimator, interactive),
                         per_seed=per_seed_out is not None, **options)
+    if not writer:  # process 0 writes the results of all processes
+        return 0
     if per_seed_out is not None:
         save_per_seed(per_seed_out, result.pop("per_seed"))
         result["per_seed_file"] = str(per_seed_out)

@@ -258,7 +258,7 @@ def default_windows(t_final: float) -> tuple[tuple[float, float], ...]:
 
 def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chunk: int,
                 progress: Callable[[int, int], None] | None = None, trajectories=(),
-                **options) -> dict[str, Any]:
+                chunk_ids=None, **options) -> dict[str, Any]:
     """Per-seed L2 errors of ``estimator`` on the seeds ``seed_ids`` of ``scenario``, streamed.
 
     Per chunk of ``chunk`` seeds (the last one padded with its last seed, so everything compiles
@@ -268,18 +268,24 @@ def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chu
     estimator_seconds, metrics_seconds, compile_seconds, trajectories {seed: (t_hat, x (M, n),
     x_hat (M, n))} for the seeds listed in ``trajectories``}. ``progress(done, total)`` is
     called with done = 0 before the estimator compiles, then after every chunk.
+    ``chunk_ids``: run only these chunks (seed_ids[c*chunk:(c+1)*chunk]; default all); then
+    "errors" and "diverged" are lists, one array per chunk run (``parallel.gather_chunks``).
     """
     from jaxobs.metrics import window_errors, window_weights
     from jaxobs.simulate import simulate
 
     seed_ids = np.asarray(seed_ids, dtype=np.int64)
-    total = len(seed_ids)
+    everything = chunk_ids is None
+    if everything:
+        chunk_ids = range(-(-len(seed_ids) // chunk))
+    total = sum(len(seed_ids[c * chunk:(c + 1) * chunk]) for c in chunk_ids)
     keep = {int(s) for s in trajectories}
     errors, bad, kept = [], [], {}
     sim_s = est_s = met_s = 0.0
     prepared = weights = idx = None
-    for start in range(0, total, chunk):
-        ids = seed_ids[start:start + chunk]
+    done = 0
+    for c in chunk_ids:
+        ids = seed_ids[c * chunk:(c + 1) * chunk]
         k = len(ids)
         s0 = time.perf_counter()
         traj = simulate(scenario, np.concatenate([ids, np.full(chunk - k, ids[-1])]))
@@ -306,11 +312,17 @@ def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chu
         for i in np.flatnonzero(np.isin(ids, list(keep))):
             kept[int(ids[i])] = (np.asarray(t_hat), np.asarray(x[i]), np.asarray(x_hat[i]))
         met_s += time.perf_counter() - m0
+        done += k
         if progress is not None:
-            progress(start + k, total)
+            progress(done, total)
+    if prepared is None:  # no chunk here (a process of a run with fewer chunks than processes)
+        prepared = prepare_estimator(estimator, scenario, scenario.times, scenario.inputs(),
+                                     design=design, chunk=chunk, **options)
     extra = dict(prepared.extra)
     comp_s = extra.pop("compile_seconds", 0.0)
-    return {"errors": np.concatenate(errors), "diverged": np.concatenate(bad), "extra": extra,
+    if everything:
+        errors, bad = np.concatenate(errors), np.concatenate(bad)
+    return {"errors": errors, "diverged": bad, "extra": extra, "seeds_run": total,
             "simulate_seconds": sim_s, "estimator_seconds": est_s, "metrics_seconds": met_s,
             "compile_seconds": comp_s, "trajectories": kept}
 
@@ -404,9 +416,16 @@ def montecarlo(
     labels = [window_label(w) for w in windows]
     chunk = min(int(chunk), int(seeds))
     check_size(scenario, seeds, chunk, len(windows))
+    from jaxobs.parallel import gather_chunks, process_chunks
+
+    n_chunks = -(-int(seeds) // chunk)
+    mine = process_chunks(n_chunks)  # all chunks in one process (parallel module docstring)
     run = seed_errors(estimator, scenario, np.arange(int(seeds)), windows, design=design,
-                      chunk=chunk, progress=progress, trajectories=trajectories, **options)
-    errors, diverged = run["errors"], run["diverged"]
+                      chunk=chunk, progress=progress, trajectories=trajectories,
+                      chunk_ids=mine, **options)
+    n = scenario.system.n_states
+    errors = gather_chunks(run["errors"], n_chunks, (len(windows), n))
+    diverged = gather_chunks(run["diverged"], n_chunks, dtype=bool)
     out_windows = {lab: seed_statistics(errors[:, i], diverged).to_json()
                    for i, lab in enumerate(labels)}
     est_s = run["estimator_seconds"]
@@ -423,12 +442,13 @@ def montecarlo(
         "diverged": int(diverged.sum()),
         "diverged_seeds": np.flatnonzero(diverged).tolist(),
         "wall_seconds": time.perf_counter() - w0,
-        "ns_per_seed_step": est_s / (seeds * n_steps) * 1e9,
+        "ns_per_seed_step": est_s / (max(run["seeds_run"], 1) * n_steps) * 1e9,
         "estimator_seconds": est_s,
         "compile_seconds": run["compile_seconds"],
         "simulate_seconds": run["simulate_seconds"],
         "metrics_seconds": run["metrics_seconds"],
         "chunk": chunk,
+        "processes": jax.process_count(),
         "state_names": list(scenario.system.state_names),
         **run["extra"],
     }

@@ -1,0 +1,63 @@
+"""Monte Carlo across two local CPU processes (jax.distributed, gloo collectives): the same
+statistics and per-seed errors, bit for bit, as one process."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxobs import JaxobsError
+from jaxobs.cli import main
+from jaxobs.parallel import initialize
+
+ROOT = Path(__file__).resolve().parents[1]
+ARGS = ["montecarlo", "--estimator", "ekf", "--seeds", "5", "--t-final", "0.3", "--chunk", "2"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_statistics_of_one(tmp_path):
+    port = free_port()
+    env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+           "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "jaxobs", *ARGS, "--coordinator", f"127.0.0.1:{port}",
+         "--num-processes", "2", "--process-id", str(i), "--out", str(tmp_path / f"p{i}.json"),
+         "--save-per-seed", str(tmp_path / f"p{i}.npz")],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    try:
+        outs = [p.communicate(timeout=240) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert main([*ARGS, "--out", str(tmp_path / "one.json"),
+                 "--save-per-seed", str(tmp_path / "one.npz")]) == 0
+    two, one = (json.loads((tmp_path / f).read_text()) for f in ("p0.json", "one.json"))
+    assert not (tmp_path / "p1.json").exists()  # process 0 writes
+    assert two["processes"] == 2 and one["processes"] == 1
+    assert two["windows"] == one["windows"] and two["diverged_seeds"] == one["diverged_seeds"]
+    a, b = np.load(tmp_path / "p0.npz"), np.load(tmp_path / "one.npz")
+    assert a["errors"].shape == (5, 1, 4)
+    np.testing.assert_array_equal(a["errors"], b["errors"])
+    np.testing.assert_array_equal(a["seeds"], b["seeds"])
+
+
+def test_initialize_flags():
+    assert initialize() is False  # no flags, no cluster: one process
+    assert initialize("127.0.0.1:1234", 1, 0) is False
+    with pytest.raises(JaxobsError, match="give all three"):
+        initialize("127.0.0.1:1234", 2, None)
+    with pytest.raises(JaxobsError, match="--process-id: expected 0..1"):
+        initialize("127.0.0.1:1234", 2, 2)
+    with pytest.raises(JaxobsError, match="--coordinator: expected HOST:PORT"):
+        initialize("localhost", 2, 0)
