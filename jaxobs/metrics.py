@@ -150,18 +150,23 @@ def window_weights(t, windows) -> np.ndarray:
     return out
 
 
-def _window_errors(weights, x, x_hat):
+def _window_errors(weights, x, x_hat, covering):
     e2 = (x - x_hat) ** 2  # (S, M, n)
-    sums = [jnp.einsum("smn,m->sn", e2, w, precision="highest") for w in weights]
-    total = jnp.sum(e2, axis=(1, 2))  # non-finite iff some x or x_hat entry is (or e2 overflows)
-    return jnp.sqrt(jnp.stack(sums, axis=1)), ~jnp.isfinite(total)
+    l2 = jnp.sqrt(jnp.stack([jnp.einsum("smn,m->sn", e2, w, precision="highest")
+                             for w in weights], axis=1))
+    if covering is None:  # non-finite iff some x or x_hat entry is (or e2 overflows)
+        return l2, ~jnp.isfinite(jnp.sum(e2, axis=(1, 2)))
+    return l2, ~jnp.all(jnp.isfinite(l2[:, covering]), axis=-1)
 
 
-window_errors_jit = jax.jit(_window_errors)
+window_errors_jit = jax.jit(_window_errors, static_argnums=3)
 
 
 def window_errors(weights, x, x_hat):
     """Per-seed L2 errors (S, W, n) of x - x_hat (S, M, n) under ``window_weights`` (W, M), and
     the (S,) diverged flags (a non-finite entry in x or x_hat, or squared errors that overflow),
-    jitted: device arrays stay on their device and only the small results leave it."""
-    return window_errors_jit(weights, x, x_hat)
+    jitted: device arrays stay on their device and only the small results leave it. A window
+    that weighs every sample (such as (0, T)) gives the flags; otherwise one more pass does."""
+    w = np.asarray(weights)
+    covering = next((i for i in range(w.shape[0]) if np.all(w[i] > 0)), None)
+    return window_errors_jit(w, x, x_hat, covering)

@@ -53,5 +53,8 @@ def test_window_errors_match_l2_error_and_flag_non_finite_seeds():
     for i, w in enumerate(windows):
         np.testing.assert_allclose(np.asarray(l2)[:2, i], l2_error(t, x[:2], x_hat[:2], w),
                                    rtol=1e-13, atol=0)
+    x_hat[1, 3, 0] = np.nan  # outside the second window: flagged without a covering window
+    _, bad = window_errors(window_weights(t, windows[1:]), x, x_hat)
+    assert np.asarray(bad).tolist() == [False, True, True]
     with pytest.raises(JaxobsError, match="window"):
         window_weights(t, ((3.0, 4.0),))
