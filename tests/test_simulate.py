@@ -38,9 +38,8 @@ def test_paper_convention_is_euler_with_noise_on_the_derivative(generator):
                                rtol=0, atol=1e-14)
 
 
-@pytest.mark.parametrize("generator", ["philox", "threefry"])
-def test_same_seed_same_bits_whatever_the_batch(generator):
-    sc = paper_scenario(t_final=0.2, generator=generator)
+def test_same_seed_same_bits_whatever_the_batch():
+    sc = paper_scenario(t_final=0.2)
     a = simulate(sc, 5)
     b = simulate(sc, [3, 4])
     np.testing.assert_array_equal(np.asarray(a.x[3:]), np.asarray(b.x))

@@ -146,8 +146,9 @@ def test_streamed_errors_on_an_estimator_with_a_coarser_grid():
 
     MC.register_estimator("coarse-test", prepare)
     try:
-        sc = paper_scenario(t_final=1.0)
-        res = MC.montecarlo("coarse-test", seeds=3, scenario=sc, chunk=2, per_seed=True)
+        sc = paper_scenario(t_final=6.0)  # the simulation compiled for the tests above
+        res = MC.montecarlo("coarse-test", seeds=3, scenario=sc, chunk=2, per_seed=True,
+                            windows=((0.0, 1.0),))
     finally:
         del MC.ESTIMATORS["coarse-test"]
     tr = simulate(sc, 3)
