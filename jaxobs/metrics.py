@@ -1,13 +1,16 @@
 """Error metrics: the paper's per-state L2-in-time error on a window, RMSE, and seed statistics.
 
 A seed whose truth or estimate holds NaN or inf is *diverged*: it is counted and listed, never
-averaged in.
+averaged in. ``window_weights`` / ``window_errors`` compute the same L2 errors for many windows
+at once as one jitted weighted sum over time (the streamed Monte Carlo path).
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxobs._validation import JaxobsError
@@ -132,3 +135,38 @@ def error_summary(t, x, x_hat, windows=((0.0, 15.0), (5.0, 15.0))) -> dict:
     out["diverged"] = int(bad.sum())
     out["diverged_seeds"] = np.flatnonzero(bad).tolist()
     return out
+
+
+def window_weights(t, windows) -> np.ndarray:
+    """Trapezoid weights (W, N+1) of each window on the grid t: e2 @ weights[w] equals
+    ``np.trapezoid(e2[mask_w], t[mask_w])`` up to the order of the additions."""
+    t = np.asarray(t, dtype=float)
+    out = np.zeros((len(windows), t.shape[0]))
+    for i, w in enumerate(windows):
+        idx = np.flatnonzero(_window_mask(t, w))
+        dt = np.diff(t[idx])
+        out[i, idx[:-1]] += 0.5 * dt
+        out[i, idx[1:]] += 0.5 * dt
+    return out
+
+
+def _window_errors(weights, x, x_hat, covering):
+    e2 = (x - x_hat) ** 2  # (S, M, n)
+    l2 = jnp.sqrt(jnp.stack([jnp.einsum("smn,m->sn", e2, w, precision="highest")
+                             for w in weights], axis=1))
+    if covering is None:  # non-finite iff some x or x_hat entry is (or e2 overflows)
+        return l2, ~jnp.isfinite(jnp.sum(e2, axis=(1, 2)))
+    return l2, ~jnp.all(jnp.isfinite(l2[:, covering]), axis=-1)
+
+
+window_errors_jit = jax.jit(_window_errors, static_argnums=3)
+
+
+def window_errors(weights, x, x_hat):
+    """Per-seed L2 errors (S, W, n) of x - x_hat (S, M, n) under ``window_weights`` (W, M), and
+    the (S,) diverged flags (a non-finite entry in x or x_hat, or squared errors that overflow),
+    jitted: device arrays stay on their device and only the small results leave it. A window
+    that weighs every sample (such as (0, T)) gives the flags; otherwise one more pass does."""
+    w = np.asarray(weights)
+    covering = next((i for i in range(w.shape[0]) if np.all(w[i] > 0)), None)
+    return window_errors_jit(w, x, x_hat, covering)

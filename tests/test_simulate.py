@@ -4,6 +4,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from jaxobs import JaxobsError, two_link_arm
+from jaxobs.random import normal_block
 from jaxobs.simulate import Scenario, paper_scenario, simulate
 
 
@@ -18,17 +19,23 @@ def test_none_matches_dop853_reference():
     np.testing.assert_array_equal(np.asarray(traj.y[0]), np.asarray(traj.x[0, :, :2]))
 
 
-def test_paper_convention_is_euler_with_noise_on_the_derivative():
-    sc = paper_scenario(t_final=0.05)
+@pytest.mark.parametrize("generator", ["philox", "threefry"])
+def test_paper_convention_is_euler_with_noise_on_the_derivative(generator):
+    # 71 samples: one block of 64 steps and a last, partial one (the philox path)
+    sc = paper_scenario(t_final=0.07, generator=generator)
     traj = simulate(sc, 2)
     sys = sc.system
-    key = jax.random.PRNGKey(1)
-    w = np.asarray(jax.random.normal(key, (51, 6))) * np.sqrt(0.1)
-    x = np.array([1.0, 1.0, 1.0, 1.0])
-    for k in range(50):
-        x = x + 0.001 * (np.asarray(sys.vector_field(x, np.zeros(2))) + w[k, :4])
-    np.testing.assert_allclose(np.asarray(traj.x[1, -1]), x, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(np.asarray(traj.y[1, 0]), [1.0, 1.0] + w[0, 4:], atol=1e-14)
+    if generator == "threefry":  # the earlier generator, still selectable
+        w = np.asarray(jax.random.normal(jax.random.PRNGKey(1), (71, 6))) * np.sqrt(0.1)
+    else:
+        w = np.asarray(normal_block([1], 71, 6))[0] * np.sqrt(0.1)
+    xs = [np.array([1.0, 1.0, 1.0, 1.0])]
+    for k in range(70):
+        xs.append(xs[-1] + 0.001 * (np.asarray(sys.vector_field(xs[-1], np.zeros(2)))
+                                    + w[k, :4]))
+    np.testing.assert_allclose(np.asarray(traj.x[1]), np.array(xs), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(traj.y[1]), np.array(xs)[:, :2] + w[:, 4:],
+                               rtol=0, atol=1e-14)
 
 
 def test_same_seed_same_bits_whatever_the_batch():
@@ -63,6 +70,7 @@ def test_sde_convention_shapes_and_statistics():
         (dict(dt=-1e-3), "dt: expected a positive"),
         (dict(t_final=1.0005), "t_final: expected a whole number"),
         (dict(noise="brownian"), "noise: expected one of"),
+        (dict(generator="mt19937"), "generator: expected one of"),
     ],
 )
 def test_bad_scenarios(kwargs, match):

@@ -5,7 +5,12 @@ from __future__ import annotations
 import json
 
 from jaxobs._validation import JaxobsError
-from jaxobs.commands._common import add_scenario_arguments, check_writable, scenario_from_args
+from jaxobs.commands._common import (
+    add_scenario_arguments,
+    check_trajectories_fit,
+    check_writable,
+    scenario_from_args,
+)
 
 
 def add_arguments(p):
@@ -33,7 +38,9 @@ def run(args) -> int:
     if not 0 <= args.margin < float("inf"):  # before the simulation
         raise JaxobsError(f"--margin: expected a non-negative number, got {args.margin}")
     out = check_writable(args.out) if args.out else None
-    bounds = compute_bounds(scenario_from_args(args), args.seeds, args.margin)
+    scenario = scenario_from_args(args)
+    check_trajectories_fit(scenario, args.seeds)
+    bounds = compute_bounds(scenario, args.seeds, args.margin)
     data = {k: [lo, hi] for k, (lo, hi) in bounds.items()}
     print(json.dumps(data, indent=1))
     if out is not None:

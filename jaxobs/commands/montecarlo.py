@@ -1,7 +1,8 @@
 """Run an estimator over many noise seeds of the paper scenario and save the error statistics.
 
     jaxobs montecarlo --estimator {nlpv,ekf,ekf-cd,ukf,iekf,mhe} --seeds N [--dt DT]
-                      [--t-final T] [--noise {paper,sde}] [--design design.json] --out mc.json
+                      [--t-final T] [--noise {paper,sde}] [--design design.json]
+                      [--save-per-seed FILE] --out mc.json
 
 The JSON holds estimator, seeds, dt, t_final, noise, noise_maps, windows ({"0-15": {mean, std,
 median}, ...}: per-state L2 errors over seeds), diverged (count), wall_seconds, ns_per_seed_step,
@@ -12,11 +13,17 @@ Without --design, nlpv runs the default design solved for the run's noise maps
 (``jaxobs.study.montecarlo.default_design``; about 20 s). A --design file is re-verified on this
 run's truth; an unverified one, or one solved for other noise maps or another system, is refused
 unless --allow-unverified-design (recorded in the JSON).
+Seeds are streamed a chunk at a time (memory bounded by --chunk whatever --seeds);
+--save-per-seed writes the per-seed errors (.npz: seeds, windows, errors (S, W, n), diverged)
+whole or not at all. With --coordinator/--num-processes/--process-id (or a cluster's environment)
+the seeds are shared among processes and process 0 writes (docs/distributed.md).
 """
 
 from __future__ import annotations
 
 import sys
+import time
+from pathlib import Path
 
 from jaxobs.commands._common import (
     add_scenario_arguments,
@@ -57,34 +64,87 @@ def add_arguments(p):
     p.add_argument("--weighting", default=None, choices=("noise-model", "paper"),
                    help="mhe: weights from the scenario's noise model (default, as `jaxobs "
                         "reproduce`) or the paper's printed weights")
+    p.add_argument("--save-per-seed", default=None, metavar="FILE",
+                   help="also write the per-seed errors to this .npz (seeds, windows, errors "
+                        "(S, W, n), diverged)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="run as one of several processes (jax.distributed): the address of "
+                        "process 0; with --num-processes and --process-id. Without them a "
+                        "cluster's environment (SLURM, Open MPI) is detected")
+    p.add_argument("--num-processes", type=int, default=None, metavar="N",
+                   help="number of processes (with --coordinator)")
+    p.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process's index 0..N-1 (with --coordinator); process 0 writes")
     p.add_argument("--out", required=True, help="output JSON file")
 
 
 class _Progress:
-    """A one-line progress bar on stderr, only when stdout is a terminal."""
+    """A one-line progress bar with an ETA on stderr, only when stdout is a terminal; a line
+    while the estimator compiles (``done == 0``)."""
 
     def __init__(self, label: str, enabled: bool):
         self.label, self.enabled = label, enabled
+        self.t0 = time.perf_counter()
+        self.ref = None  # (time, done) after the first chunk: compilation excluded from the rate
 
     def __call__(self, done: int, total: int) -> None:
         if not self.enabled:
             return
+        now = time.perf_counter()
+        if done == 0:
+            sys.stderr.write(f"{self.label}: compiling ...\n")
+            sys.stderr.flush()
+            return
+        eta = ""
+        if self.ref is None:
+            self.ref = (now, done)
+        elif done > self.ref[1]:
+            rate = (now - self.ref[0]) / (done - self.ref[1])
+            eta = f", ETA {_clock(rate * (total - done))}"
         width = 30
         fill = int(width * done / max(total, 1))
         sys.stderr.write(f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] "
-                         f"{done}/{total} seeds")
+                         f"{done}/{total} seeds, {_clock(now - self.t0)}{eta}   ")
         if done >= total:
             sys.stderr.write("\n")
         sys.stderr.flush()
 
 
+def _clock(seconds: float) -> str:
+    s = int(round(seconds))
+    if s >= 3600:
+        return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+    return f"{s // 60}:{s % 60:02d}"
+
+
+def save_per_seed(path, per_seed: dict) -> None:
+    """Write the per-seed errors to ``path`` (.npz) by a rename: whole or not at all."""
+    import os
+
+    import numpy as np
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    try:
+        np.savez(tmp, seeds=per_seed["seeds"], windows=np.asarray(per_seed["windows"]),
+                 errors=per_seed["errors"], diverged=per_seed["diverged"])
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def run(args) -> int:
     from jaxobs._validation import JaxobsError, check_positive
     from jaxobs.design.io import load_design, write_json_atomic
+    from jaxobs.parallel import initialize
     from jaxobs.study.designs import DEFAULT_DESIGN_LABEL, default_design
-    from jaxobs.study.montecarlo import check_mhe_horizon, montecarlo
+    from jaxobs.study.montecarlo import check_mhe_horizon, check_size, default_windows, montecarlo
 
+    # before any JAX computation: jax.distributed must start before the backends
+    distributed = initialize(args.coordinator, args.num_processes, args.process_id)
     out = check_writable(args.out)
+    per_seed_out = (check_writable(args.save_per_seed, "--save-per-seed")
+                    if args.save_per_seed else None)
     if args.chunk < 1:
         raise JaxobsError(f"--chunk: expected at least 1, got {args.chunk}")
     if args.system is not None:
@@ -98,7 +158,13 @@ def run(args) -> int:
     if args.variance == 0 and args.estimator != "nlpv":
         raise JaxobsError(f"--variance: expected a positive number for {args.estimator} (its "
                           "noise statistics come from it), got 0")
-    interactive = sys.stdout.isatty()
+    check_size(scenario, args.seeds, args.chunk, len(default_windows(scenario.t_final)),
+               names={"seeds": "--seeds", "chunk": "--chunk", "t_final": "--t-final"},
+               warn=lambda msg: print(f"warning: {msg}", file=sys.stderr, flush=True))
+    import jax
+
+    writer = not distributed or jax.process_index() == 0
+    interactive = sys.stdout.isatty() and writer
     if args.estimator != "nlpv" and (args.design is not None or args.allow_unverified_design):
         raise JaxobsError(f"--design, --allow-unverified-design: only the nlpv estimator uses a "
                           f"design, not {args.estimator}")
@@ -128,7 +194,12 @@ def run(args) -> int:
         options["allow_unverified"] = args.allow_unverified_design
     result = montecarlo(args.estimator, seeds=args.seeds, scenario=scenario, design=design,
                         chunk=args.chunk, progress=_Progress(args.estimator, interactive),
-                        **options)
+                        per_seed=per_seed_out is not None, **options)
+    if not writer:  # process 0 writes the results of all processes
+        return 0
+    if per_seed_out is not None:
+        save_per_seed(per_seed_out, result.pop("per_seed"))
+        result["per_seed_file"] = str(per_seed_out)
     if design_source is not None:
         result.setdefault("design", {})["source"] = design_source
     write_json_atomic(out, result)

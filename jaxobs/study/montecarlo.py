@@ -45,8 +45,9 @@ DEFAULT_CHUNK = 500
 
 
 class Prepared(NamedTuple):
-    """A built estimator: ``run(y (S, N+1, p)) -> (t_hat (M,), x_hat (S, M, n) numpy)`` and the
-    settings to record in ``extra`` (``compile_seconds`` included where it applies)."""
+    """A built estimator: ``run(y (S, N+1, p)) -> (t_hat (M,), x_hat (S, M, n))`` (numpy or a
+    device array) and the settings to record in ``extra`` (``compile_seconds`` where it
+    applies)."""
 
     run: Callable
     extra: dict
@@ -108,7 +109,8 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None):
         if k < chunk:
             y = jnp.concatenate([y, jnp.broadcast_to(y[-1:], (chunk - k,) + y.shape[1:])])
         y = y if sharding is None else jax.device_put(y, sharding)
-        return np.asarray(jax.block_until_ready(compiled(y, t, u_arg)))[:k]
+        x_hat = jax.block_until_ready(compiled(y, t, u_arg))
+        return x_hat if k == chunk else x_hat[:k]
 
     return run, seconds
 
@@ -254,6 +256,117 @@ def default_windows(t_final: float) -> tuple[tuple[float, float], ...]:
     return ((0.0, t_final), (5.0, t_final)) if t_final > 5.0 else ((0.0, t_final),)
 
 
+def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chunk: int,
+                progress: Callable[[int, int], None] | None = None, trajectories=(),
+                chunk_ids=None, **options) -> dict[str, Any]:
+    """Per-seed L2 errors of ``estimator`` on the seeds ``seed_ids`` of ``scenario``, streamed.
+
+    Per chunk of ``chunk`` seeds (the last one padded with its last seed, so everything compiles
+    once): simulate the truth, run the estimator, and reduce each window's squared errors on
+    device (``metrics.window_errors``); only (chunk, W, n) errors leave the chunk. Returns
+    {errors (S, W, n), diverged (S,) bool, extra (the estimator's settings), simulate_seconds,
+    estimator_seconds, metrics_seconds, compile_seconds, trajectories {seed: (t_hat, x (M, n),
+    x_hat (M, n))} for the seeds listed in ``trajectories``}. ``progress(done, total)`` is
+    called with done = 0 before the estimator compiles, then after every chunk.
+    ``chunk_ids``: run only these chunks (seed_ids[c*chunk:(c+1)*chunk]; default all); then
+    "errors" and "diverged" are lists, one array per chunk run (``parallel.gather_chunks``).
+    """
+    from jaxobs.metrics import window_errors, window_weights
+    from jaxobs.simulate import simulate
+
+    seed_ids = np.asarray(seed_ids, dtype=np.int64)
+    everything = chunk_ids is None
+    if everything:
+        chunk_ids = range(-(-len(seed_ids) // chunk))
+    total = sum(len(seed_ids[c * chunk:(c + 1) * chunk]) for c in chunk_ids)
+    keep = {int(s) for s in trajectories}
+    errors, bad, kept = [], [], {}
+    sim_s = est_s = met_s = 0.0
+    prepared = weights = idx = None
+    done = 0
+    for c in chunk_ids:
+        ids = seed_ids[c * chunk:(c + 1) * chunk]
+        k = len(ids)
+        s0 = time.perf_counter()
+        traj = simulate(scenario, np.concatenate([ids, np.full(chunk - k, ids[-1])]))
+        traj.y.block_until_ready()
+        sim_s += time.perf_counter() - s0
+        if prepared is None:
+            if progress is not None:
+                progress(0, total)
+            prepared = prepare_estimator(estimator, scenario, traj.t, traj.u, design=design,
+                                         chunk=chunk, **options)
+        r0 = time.perf_counter()
+        t_hat, x_hat = prepared.run(traj.y)
+        est_s += time.perf_counter() - r0
+        m0 = time.perf_counter()
+        if weights is None:
+            t_np, t_hat = np.asarray(traj.t), np.asarray(t_hat)
+            idx = np.searchsorted(t_np, t_hat - 1e-12)
+            idx = None if np.array_equal(idx, np.arange(len(t_np))) else jnp.asarray(idx)
+            weights = window_weights(t_hat, windows)
+        x = traj.x if idx is None else traj.x[:, idx]
+        l2, div = window_errors(weights, x, x_hat)
+        errors.append(np.asarray(l2)[:k])
+        bad.append(np.asarray(div)[:k])
+        for i in np.flatnonzero(np.isin(ids, list(keep))):
+            kept[int(ids[i])] = (np.asarray(t_hat), np.asarray(x[i]), np.asarray(x_hat[i]))
+        met_s += time.perf_counter() - m0
+        done += k
+        if progress is not None:
+            progress(done, total)
+    if prepared is None:  # no chunk here (a process of a run with fewer chunks than processes)
+        prepared = prepare_estimator(estimator, scenario, scenario.times, scenario.inputs(),
+                                     design=design, chunk=chunk, **options)
+    extra = dict(prepared.extra)
+    comp_s = extra.pop("compile_seconds", 0.0)
+    if everything:
+        errors, bad = np.concatenate(errors), np.concatenate(bad)
+    return {"errors": errors, "diverged": bad, "extra": extra, "seeds_run": total,
+            "simulate_seconds": sim_s, "estimator_seconds": est_s, "metrics_seconds": met_s,
+            "compile_seconds": comp_s, "trajectories": kept}
+
+
+#: a rough cost for the time estimate of ``check_size`` (the EKF's streamed run, truth
+#: included, on one CPU core), ns per seed-step
+NS_PER_SEED_STEP_GUESS = 300.0
+#: runs longer than this get a warning with their estimated time
+WARN_SECONDS = 3600.0
+
+
+def chunk_bytes(scenario, chunk: int) -> int:
+    """Working set of one chunk of the streamed run: the truth (x, y) and the scan's block
+    buffers, the estimate x_hat and its copy, all (chunk, N+1, .) float64."""
+    from jaxobs.memory import trajectory_bytes
+
+    n, p = scenario.system.n_states, scenario.system.n_outputs
+    return trajectory_bytes(chunk, scenario.n_steps + 1, 2 * (n + p) + 2 * n, copies=1)
+
+
+def check_size(scenario, seeds: int, chunk: int, n_windows: int, *, names=None,
+               warn: Callable[[str], None] | None = None) -> None:
+    """Refuse before any work a run whose chunk or per-seed errors do not fit in memory (one
+    line naming the argument: ``names`` maps "seeds", "chunk", "t_final" to what the user typed,
+    e.g. CLI flags), and ``warn`` (a message) when it would take more than ``WARN_SECONDS``."""
+    from jaxobs.memory import check_fits
+
+    names = {"seeds": "seeds", "chunk": "chunk", "t_final": "t_final", **(names or {})}
+    n = scenario.system.n_states
+    chunk = min(int(chunk), int(seeds))
+    steps = scenario.n_steps
+    check_fits(chunk_bytes(scenario, 1), names["t_final"], scenario.t_final,
+               f"hold even one seed's trajectory of {steps} steps")
+    check_fits(chunk_bytes(scenario, chunk), names["chunk"], chunk,
+               f"hold a chunk of {chunk} seeds x {steps} steps",
+               f"use a smaller {names['chunk']}")
+    check_fits(int(seeds) * (n_windows * n * 8 + 1), names["seeds"], seeds,
+               f"keep {n_windows} x {n} errors per seed")
+    seconds = int(seeds) * steps * NS_PER_SEED_STEP_GUESS * 1e-9
+    if warn is not None and seconds > WARN_SECONDS:
+        warn(f"{seeds} seeds x {steps} steps = {seeds * steps:.3g} seed-steps: about "
+             f"{seconds / 3600:.3g} hours at ~{NS_PER_SEED_STEP_GUESS:.0f} ns per seed-step")
+
+
 def montecarlo(
     estimator: str,
     *,
@@ -268,20 +381,24 @@ def montecarlo(
     windows=None,
     chunk: int = DEFAULT_CHUNK,
     progress: Callable[[int, int], None] | None = None,
+    per_seed: bool = False,
+    trajectories=(),
     **options,
 ) -> dict[str, Any]:
     """Simulate ``seeds`` seeds, run ``estimator`` on them, and summarize: the JSON fields.
 
     The scenario is ``scenario`` or ``paper_scenario(noise, dt, t_final, noise_maps, variance)``
     with noise maps "separate" (process and measurement noise apart, the paper's EKF section)
-    for every estimator unless given. Seeds are simulated and estimated ``chunk`` at a time
-    (memory and progress; the numbers do not depend on it). Returns {estimator, seeds, dt,
-    t_final, noise, noise_maps, windows {label: {mean, std, median (n,), ...}}, diverged,
-    diverged_seeds, wall_seconds, ns_per_seed_step (estimator time only, compilation
-    excluded), ...}.
+    for every estimator unless given. Seeds are simulated, estimated and reduced to per-seed errors
+    ``chunk`` at a time (``seed_errors``: memory bounded by the chunk, whatever the seed count;
+    the numbers do not depend on it). Returns {estimator, seeds, dt, t_final, noise, noise_maps,
+    generator, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
+    wall_seconds, ns_per_seed_step (estimator time only, compilation excluded), ...}; with
+    ``per_seed`` also "per_seed": {seeds (S,), windows [labels], errors (S, W, n), diverged (S,)}
+    (numpy, not JSON), and with ``trajectories`` (seed ids) "trajectories" from ``seed_errors``.
     """
-    from jaxobs.metrics import error_summary, seed_statistics, window_label
-    from jaxobs.simulate import paper_scenario, simulate
+    from jaxobs.metrics import seed_statistics, window_label
+    from jaxobs.simulate import paper_scenario
 
     w0 = time.perf_counter()
     check_choice("estimator", estimator, tuple(ESTIMATORS))
@@ -297,43 +414,22 @@ def montecarlo(
     n_steps = steps_for(scenario.dt, scenario.t_final)
     windows = default_windows(scenario.t_final) if windows is None else tuple(windows)
     labels = [window_label(w) for w in windows]
-    per_seed = {lab: [] for lab in labels}
-    bad = []
-    sim_s = est_s = 0.0
     chunk = min(int(chunk), int(seeds))
-    prepared = None
-    for start in range(0, seeds, chunk):
-        ids = np.arange(start, min(start + chunk, seeds))
-        s0 = time.perf_counter()
-        # the last chunk is padded with its last seed so the simulation compiles once
-        padded = np.concatenate([ids, np.full(chunk - len(ids), ids[-1])])
-        traj = simulate(scenario, padded)
-        k = len(ids)
-        traj = traj._replace(x=traj.x[:k], y=traj.y[:k], seeds=traj.seeds[:k])
-        traj.x.block_until_ready()
-        sim_s += time.perf_counter() - s0
-        if prepared is None:
-            prepared = prepare_estimator(estimator, scenario, traj.t, traj.u, design=design,
-                                         chunk=chunk, **options)
-        r0 = time.perf_counter()
-        t_hat, x_hat = prepared.run(traj.y)
-        est_s += time.perf_counter() - r0
-        idx = np.searchsorted(np.asarray(traj.t), np.asarray(t_hat) - 1e-12)
-        summary = error_summary(np.asarray(t_hat), np.asarray(traj.x)[:, idx], x_hat, windows)
-        for lab in labels:
-            per_seed[lab].append(np.asarray(summary["per_seed"][lab]))
-        bad.append(np.isin(np.arange(len(ids)), summary["diverged_seeds"]))
-        if progress is not None:
-            progress(int(ids[-1]) + 1, int(seeds))
-    extra = dict(prepared.extra)
-    comp_s = extra.pop("compile_seconds", 0.0)
-    diverged = np.concatenate(bad)
-    out_windows = {}
-    for lab in labels:
-        errs = np.concatenate(per_seed[lab])
-        out_windows[lab] = seed_statistics(errs, diverged).to_json()
-    steps_run = seeds * n_steps
-    return {
+    check_size(scenario, seeds, chunk, len(windows))
+    from jaxobs.parallel import gather_chunks, process_chunks
+
+    n_chunks = -(-int(seeds) // chunk)
+    mine = process_chunks(n_chunks)  # all chunks in one process (parallel module docstring)
+    run = seed_errors(estimator, scenario, np.arange(int(seeds)), windows, design=design,
+                      chunk=chunk, progress=progress, trajectories=trajectories,
+                      chunk_ids=mine, **options)
+    n = scenario.system.n_states
+    errors = gather_chunks(run["errors"], n_chunks, (len(windows), n))
+    diverged = gather_chunks(run["diverged"], n_chunks, dtype=bool)
+    out_windows = {lab: seed_statistics(errors[:, i], diverged).to_json()
+                   for i, lab in enumerate(labels)}
+    est_s = run["estimator_seconds"]
+    result = {
         "estimator": estimator,
         "seeds": int(seeds),
         "dt": scenario.dt,
@@ -341,18 +437,27 @@ def montecarlo(
         "noise": scenario.noise,
         "noise_maps": "shared" if scenario.system.n_noises == 1 else "separate",
         "variance": float(np.asarray(scenario.noise_cov).max()),
+        "generator": "threefry" if scenario.noise == "sde" else scenario.generator,
         "windows": out_windows,
         "diverged": int(diverged.sum()),
         "diverged_seeds": np.flatnonzero(diverged).tolist(),
         "wall_seconds": time.perf_counter() - w0,
-        "ns_per_seed_step": est_s / steps_run * 1e9,
+        "ns_per_seed_step": est_s / (max(run["seeds_run"], 1) * n_steps) * 1e9,
         "estimator_seconds": est_s,
-        "compile_seconds": comp_s,
-        "simulate_seconds": sim_s,
+        "compile_seconds": run["compile_seconds"],
+        "simulate_seconds": run["simulate_seconds"],
+        "metrics_seconds": run["metrics_seconds"],
         "chunk": chunk,
+        "processes": jax.process_count(),
         "state_names": list(scenario.system.state_names),
-        **extra,
+        **run["extra"],
     }
+    if per_seed:
+        result["per_seed"] = {"seeds": np.arange(int(seeds)), "windows": labels,
+                              "errors": errors, "diverged": diverged}
+    if trajectories:
+        result["trajectories"] = run["trajectories"]
+    return result
 
 
 # ------------------------------------------------------------------ UKF, iterated EKF, MHE
