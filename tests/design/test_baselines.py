@@ -44,7 +44,8 @@ def test_quasi_lpv_1024_vertices(arm_inputs):
     # the rho box of the nominal trajectory does not hold the noisy truth's rho (rho5, rho6,
     # rho9, rho10 move with the velocities): the strict trajectory check refuses it
     tr = d.checks["trajectory"]
-    assert not d.verified and not tr["ok"] and tr["max_excursion"] > 0.1 and tr["failed"] == 0
+    assert not d.verified and not tr["ok"] and tr["failed"] == 0
+    assert tr["max_excursion"] > tr["box_tolerance"]  # the reason: outside by more than allowed
     assert len(d.L) == 11 and d.gamma.shape == (0, 4)
     assert d.max_gain <= 100.0
     assert np.all(np.isfinite(d.P))

@@ -56,10 +56,13 @@ def test_without_a_trajectory_nothing_is_verified(bounded_design, arm_inputs):
     assert rep["vertices"]["ok"] and not rep["trajectory"]["ok"] and not rep["verified"]
 
 
-def test_trajectory_leaving_the_printed_box_is_reported(bounded_design):
-    # 1/h reaches 1/(p1 p3) = 0.09790 < 0.098 whenever cos(q1 - q2) = 0
-    tr = bounded_design.checks["trajectory"]
-    assert tr["outside_box"] > 0 and 0 < tr["max_excursion"] < 0.01
+def test_trajectory_leaving_the_printed_box_is_reported(bounded_design, arm_inputs):
+    # 1/h reaches 1/(p1 p3) = 0.09790 < 0.098 whenever cos(q1 - q2) = 0: a simulated trajectory
+    # with one such state appended (whether a noise seed gets there depends on its draws)
+    x = np.asarray(arm_inputs.check_states).reshape(-1, 4)[:2000]
+    x = np.vstack([x, [[0.0, np.pi / 2, 0.0, 0.0]]])  # q1 - q2 = -pi/2: theta2 = -1 (in box)
+    tr = check_certificate(bounded_design, arm_inputs.embedding, trajectory=x)["trajectory"]
+    assert tr["outside_box"] >= 1 and 0 < tr["max_excursion"] < 0.01
 
 
 def test_check_arguments(bounded_design, arm_inputs):

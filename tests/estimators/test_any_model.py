@@ -114,7 +114,9 @@ def test_every_construct_through_the_nlpv_observer():
     design = NL.paper_gains_design(emb)
     cfg = NL.nlpv_config(sc.dt, solver="heun")
     plain = NL.nlpv_observer(user, design, cfg, use_input=False)
-    notes = check_batched(sc, "nlpv", plain, design=design, embedding=user, solver="heun")
+    # the paper's printed gains have no P to verify: run explicitly unverified, as Table 2 does
+    notes = check_batched(sc, "nlpv", plain, design=design, embedding=user, solver="heun",
+                          allow_unverified=True)
     assert notes == [], notes  # the solve with a constant matrix: its LU folded
 
 

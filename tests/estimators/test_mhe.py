@@ -88,10 +88,10 @@ def _window_sequence(cfg, system, y, u):
 @pytest.mark.parametrize("weighting", ["paper", "noise-model"])
 def test_every_window_optimum_matches_scipy(short_truth, solver, weighting):
     """Every window of a run (full information, then moving) is solved to scipy's optimum:
-    states to 1e-8 (5e-8, see below), cost to 1e-12 (relative), our gradient no larger than at
-    scipy's solution, with the paper's weights and the noise-model weights (process weight 2e5,
-    measurement 10, EKF arrival). tol 1e-10: at the default 1e-6 the states agree to about 1e-6
-    (the Gauss-Newton rate is linear on these residuals), the costs to 1e-12."""
+    states to 1e-8, cost to 1e-12 (relative), our gradient no larger than at scipy's solution,
+    with the paper's weights and the noise-model weights (process weight 2e5, measurement 10,
+    EKF arrival). tol 1e-10: at the default 1e-6 the states agree to about 1e-6 (the
+    Gauss-Newton rate is linear on these residuals), the costs to 1e-12."""
     sc, tr = short_truth
     cfg = (MHEConfig(mhe_dt=0.05, solver=solver, tol=1e-10) if weighting == "paper"
            else noise_model_config(sc, 0.05, solver=solver, tol=1e-10))
@@ -100,13 +100,20 @@ def test_every_window_optimum_matches_scipy(short_truth, solver, weighting):
                                                            tr.u[idx])
     assert info.converged.all(), info
     # scipy stops on cost changes, which resolve the states only to about sqrt(eps J / lambda_min)
-    # ~ 3e-8 on the noise-model weights (its |grad J| up to 7e-8 there, ours <= 2e-9; the
-    # gradient check below is the sharp one), hence 5e-8 there
-    atol = 1e-8 if weighting == "paper" else 5e-8
-    grad = jax.jit(jax.grad(lambda z, w: window_objective(cfg, sc.system, z, w)))
+    # (up to 3e-8 here): its solution is polished by two Newton steps on the exact Hessian
+    # (dense, an independent method) before the states are compared to 1e-8
+    atol = 1e-8
+    objective = lambda z, w: window_objective(cfg, sc.system, z, w)  # noqa: E731
+    grad = jax.jit(jax.grad(objective))
+    hess = jax.jit(jax.hessian(objective))
     for k in range(idx.size):
         window = jax.tree.map(lambda a, k=k: a[k], windows)
         ref_cost, ref_z = _scipy_window_cost(cfg, window, z_warm[k])
+        for _ in range(2):
+            zz = jnp.asarray(ref_z)
+            step = np.linalg.solve(np.asarray(hess(zz, window)).reshape(zz.size, zz.size),
+                                   np.asarray(grad(zz, window)).ravel())
+            ref_z = np.asarray(ref_z) - step.reshape(np.shape(ref_z))
         ours = float(window_objective(cfg, sc.system, jnp.asarray(z_opt[k]), window))
         assert ours == pytest.approx(float(info.cost[k]), rel=1e-12)
         assert ours == pytest.approx(ref_cost, rel=1e-12, abs=1e-12), (k, ours, ref_cost)
@@ -182,9 +189,10 @@ def test_gradient_wrt_log_weights_matches_finite_differences(arrival):
 @pytest.mark.slow
 def test_errors_paper_weights_and_finer_grid():
     """Paper weights at dt = 0.05 on the EKF's truth: L2 on 5..15 s within 3x of the paper's
-    row. Noise-model weights (EKF arrival): positions at dt = 0.005 clearly beat dt = 0.05."""
+    row. Noise-model weights (EKF arrival): positions at dt = 0.005 clearly beat dt = 0.05.
+    Medians over 8 seeds (2 seeds left the x2 comparison to the draws of those seeds)."""
     sc = paper_scenario()
-    tr = simulate(sc, 2)
+    tr = simulate(sc, 8)
     t, x = np.asarray(tr.t), np.asarray(tr.x)
 
     def errors(cfg):
