@@ -23,7 +23,7 @@ METHODS = ("nlpv", "dmvt", "qlpv", "h2")
 
 
 def add_arguments(p):
-    from jaxobs.design.nlpv_lmi import DEFAULT_SIGMA
+    from jaxobs.design.constants import DEFAULT_SIGMA
 
     p.add_argument("--method", default="nlpv", choices=METHODS,
                    help="nlpv: Theorem 1 (default); dmvt: convex-embedding baseline; "
@@ -131,8 +131,8 @@ def _design(args, inputs, gain_bound, **extra):
 def run(args) -> int:
     from jaxobs._validation import check_positive
     from jaxobs.commands._common import check_writable
+    from jaxobs.design.constants import DEFAULT_SIGMA
     from jaxobs.design.io import save_design, write_json_atomic
-    from jaxobs.design.nlpv_lmi import DEFAULT_SIGMA
     from jaxobs.design.table1 import (
         design_summary,
         table1,

@@ -21,7 +21,7 @@ _EXPORTS = {
     "noise_maps_name": "io", "design_h2": "h2", "noise_intensity_weights": "h2",
     "absorb_excess": "certificate",
     "design_nlpv": "nlpv_lmi", "gain_tradeoff": "nlpv_lmi", "InfeasibleDesign": "nlpv_lmi",
-    "TradeoffPoint": "nlpv_lmi", "solve_vertex_lmi": "nlpv_lmi", "DEFAULT_SIGMA": "nlpv_lmi",
+    "TradeoffPoint": "nlpv_lmi", "solve_vertex_lmi": "nlpv_lmi", "DEFAULT_SIGMA": "constants",
     "design_dmvt": "baselines", "design_quasi_lpv": "baselines",
     "check_certificate": "certificate", "lmi_blocks": "certificate",
     "arm_design_inputs": "defaults", "ArmDesignInputs": "defaults",

@@ -41,6 +41,7 @@ import cvxpy as cp
 import numpy as np
 
 from jaxobs._validation import JaxobsError, check_positive, check_shape
+from jaxobs.design.constants import DEFAULT_SIGMA
 from jaxobs.design.infeasibility import LMIData, prove_infeasible
 from jaxobs.design.io import Design
 from jaxobs.design.polytope import (
@@ -50,11 +51,6 @@ from jaxobs.design.polytope import (
     vertices,
 )
 
-#: Decay rate used when none is given. The paper does not print its sigma; with the paper's
-#: bounds and Gamma from the nominal trajectory, Theorem 1 reproduces the paper's regime
-#: (sqrt(mu) ~ 1e-5, L0 D = E, gains ~ 1e5) for sigma <= about 0.01 and loses the exact
-#: cancellation above (see the report). ``jaxobs design --sigma`` changes it.
-DEFAULT_SIGMA = 0.01
 #: Strictness margins of Theorem 1 "as printed" (P > 0, M > 0 as P >= p_min I, M >= m_min I).
 PRINTED_P_MIN = 1e-6
 PRINTED_M_MIN = 1e-6
