@@ -88,7 +88,7 @@ def check_measurements(estimator: Estimator, y, u, t, *, batched: bool):
     return y, u, t
 
 
-def _check_x0(estimator: Estimator, x0_hat):
+def check_x0(estimator: Estimator, x0_hat):
     x0_hat = jnp.asarray(x0_hat, dtype=jnp.float64)
     if x0_hat.shape != (estimator.n_states,):
         raise JaxobsError(
@@ -116,7 +116,7 @@ def run(
 ) -> EstimateResult:
     """Run ``estimator`` over one measurement sequence: x_hat (N+1, n)."""
     y, u, t = check_measurements(estimator, y, u, t, batched=False)
-    x0 = _check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
+    x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
     return _run(estimator, x0, y, u, t)
 
 
@@ -134,5 +134,5 @@ def run_batched(
 ) -> EstimateResult:
     """Run over a batch of seeds with ``vmap``: x_hat (S, N+1, n); one input sequence for all."""
     y, u, t = check_measurements(estimator, y, u, t, batched=True)
-    x0 = _check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
+    x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
     return _run_batched(estimator, x0, y, u, t)

@@ -84,7 +84,7 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None):
     again) and returns x_hat (S, N+1, n) as numpy. ``fallback_extra(est)`` is what to record
     of the parts that run under ``vmap``.
     """
-    from jaxobs.estimators._batching.run import run_seeds_last
+    from jaxobs.estimators import run_seeds_last
 
     t = jnp.asarray(t)
     u_arg = None if u is None else jnp.asarray(u)

@@ -27,23 +27,17 @@ from jaxobs.estimators.base import (
     EstimateResult,
     Estimator,
     Observation,
-    _check_x0,
     check_measurements,
+    check_x0,
 )
 
 
-class SeedsLastEstimator(eqx.Module):
-    """``init(x0_hat (n,), n_seeds) -> state`` and ``step(state, Observation) -> (state, out)``
-    on seeds-last arrays (module docstring); sizes as in ``base.Estimator``. ``notes``: one
-    line per part of the step that runs under ``vmap`` over the seeds instead of entry by
-    entry (a model the fast path does not cover), for a run's diagnostics."""
+class SeedsLastEstimator(Estimator):
+    """``base.Estimator``'s fields with ``init(x0_hat (n,), n_seeds) -> state`` and
+    ``step(state, Observation) -> (state, out)`` on seeds-last arrays (module docstring).
+    ``notes``: one line per part of the step that runs under ``vmap`` over the seeds instead of
+    entry by entry (a model the fast path does not cover), for a run's diagnostics."""
 
-    init: Callable = eqx.field(static=True)
-    step: Callable = eqx.field(static=True)
-    n_states: int = eqx.field(static=True)
-    n_outputs: int = eqx.field(static=True)
-    n_inputs: int = eqx.field(static=True)
-    name: str = eqx.field(static=True, default="estimator")
     notes: tuple[str, ...] = eqx.field(static=True, default=())
 
 
@@ -209,8 +203,7 @@ def run_seeds_last(
     diagnostics, (S, N+1, ...), otherwise they are not computed. Each seed's numbers do not
     depend on the other seeds of the batch (run a large study in chunks of seeds).
     """
-    proxy = Estimator(None, None, est.n_states, est.n_outputs, est.n_inputs, est.name)
     no_input = u is None
-    y, u, t = check_measurements(proxy, y, u, t, batched=True)
-    x0 = _check_x0(proxy, np.zeros(est.n_states) if x0_hat is None else x0_hat)
+    y, u, t = check_measurements(est, y, u, t, batched=True)
+    x0 = check_x0(est, np.zeros(est.n_states) if x0_hat is None else x0_hat)
     return _run(est, x0, y, None if no_input else u, t, diagnostics)
