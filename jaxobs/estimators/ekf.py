@@ -56,13 +56,15 @@ from jaxobs._validation import JaxobsError, check_choice, check_pd, check_positi
 from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator, StepOutput
 from jaxobs.estimators.integrate import (
-    SOLVERS,
+    SCHEMES,
     check_positive_int,
     propagate,
     tableau_for,
     transition,
 )
-from jaxobs.estimators.linalg import joseph_update, stage, symmetric
+from jaxobs.estimators.linalg import stage, symmetric
+from jaxobs.estimators.updates import measurement_update
+from jaxobs.systems.model import dynamics_of, is_discrete
 
 
 class EKFConfig(NamedTuple):
@@ -73,9 +75,15 @@ class EKFConfig(NamedTuple):
         Q: (n, n) process-noise intensity (per unit time; per step Q dt), symmetric PSD.
         R: (p, p) measurement covariance per sample, symmetric PD.
         P0: (n, n) initial covariance, symmetric PD.
-        solver: diffrax solver of the continuous-discrete prediction (``SOLVERS``).
-        substeps: solver steps per sample interval (continuous-discrete form).
+        solver: the scheme of the continuous-discrete form's moment ODEs (``SCHEMES``).
+        substeps: integration steps per sample interval (both the moment ODEs and ``scheme``).
         use_input: False drops the model's input term (exact when the input is zero).
+        scheme: the scheme of the sample-to-sample transition x_{k+1} = F(x_k, u_k) that the
+            EKF, IEKF and UKF propagate a continuous-time model with ("euler", "rk4" or a
+            diffrax solver's name, ``SCHEMES``); unused for a discrete-time model.
+
+    For a discrete-time model Q is the per-step covariance of the process noise (the
+    transition is the model's map), for a continuous one an intensity (per step Q dt).
     """
 
     dt: float
@@ -85,17 +93,19 @@ class EKFConfig(NamedTuple):
     solver: str = "tsit5"
     substeps: int = 1
     use_input: bool = True
+    scheme: str = "euler"
 
 
 def ekf_config(system, dt: float, Q, R, P0=None, *, solver: str = "tsit5", substeps: int = 1,
-               use_input: bool = True) -> EKFConfig:
+               use_input: bool = True, scheme: str = "euler") -> EKFConfig:
     """A checked ``EKFConfig`` for ``system``: Q (n, n) PSD, R (p, p) PD, P0 (n, n) PD (default I).
 
     Q and R may be given as scalars (times the identity).
     """
     n, p = system.n_states, system.n_outputs
     check_positive("dt", dt)
-    check_choice("solver", solver, tuple(SOLVERS))
+    check_choice("solver", solver, SCHEMES)
+    check_choice("scheme", scheme, SCHEMES)
     substeps = check_positive_int("substeps", substeps)
 
     def mat(name, value, size, semidefinite):
@@ -115,7 +125,7 @@ def ekf_config(system, dt: float, Q, R, P0=None, *, solver: str = "tsit5", subst
     return EKFConfig(
         float(dt), mat("Q", Q, n, True), mat("R", R, p, False),
         mat("P0", np.eye(n) if P0 is None else P0, n, False), solver, int(substeps),
-        bool(use_input),
+        bool(use_input), scheme,
     )
 
 
@@ -138,14 +148,14 @@ def noise_statistics(scenario) -> tuple[np.ndarray, np.ndarray]:
 
 
 def config_for(scenario, *, P0=None, solver: str = "tsit5", substeps: int = 1,
-               use_input: bool | None = None) -> EKFConfig:
+               use_input: bool | None = None, scheme: str = "euler") -> EKFConfig:
     """``ekf_config`` with Q, R from ``noise_statistics(scenario)``, dt from the scenario and
     ``use_input`` = whether the scenario's input is nonzero somewhere on the grid."""
     Q, R = noise_statistics(scenario)
     if use_input is None:
         use_input = bool(np.any(np.asarray(scenario.inputs()) != 0))
     return ekf_config(scenario.system, scenario.dt, Q, R, P0, solver=solver, substeps=substeps,
-                      use_input=use_input)
+                      use_input=use_input, scheme=scheme)
 
 
 class EKFState(NamedTuple):
@@ -155,42 +165,46 @@ class EKFState(NamedTuple):
     P: jax.Array
 
 
-def model(system, use_input: bool):
-    """f(x, u): the vector field, or the drift alone without input (u None or unused)."""
+def transition_of(system, config: EKFConfig) -> Callable:
+    """F(x, u): the state after one sample interval. A discrete-time model's own map; a
+    continuous one propagated by ``config.scheme`` with ``config.substeps`` steps (Euler by
+    default: x + dt f(x, u)). Without input (``use_input`` False, u None) f is taken at u = 0."""
+    f = dynamics_of(system, config.use_input)
+    if is_discrete(system):
+        return f
+    return transition(f, config.dt, tableau_for(config.scheme, "scheme"), config.substeps)
 
-    def f(x, u):
-        if use_input and system.n_inputs and u is not None:
-            return system.vector_field(x, u)
-        return system.drift(x)
 
-    return f
+def process_covariance(system, config: EKFConfig):
+    """The per-step process covariance the prediction adds: Q dt (continuous), Q (discrete)."""
+    Q = jnp.asarray(config.Q)
+    return Q if is_discrete(system) else Q * config.dt
 
 
-def _diagnostics(r, nis):
+def innovation_diagnostics(r, nis, *unused):
+    """The per-step diagnostics of every Kalman-type filter: innovation (p,), NIS ()."""
     return {"innovation": r, "nis": nis}
 
 
 def ekf(system, config: EKFConfig) -> Estimator:
     """The continuous-time (Kalman-Bucy) EKF as a plain ``Estimator`` (module docstring).
 
-    Step k: update with y_k, report the filtered estimate x(t_k), predict to t_{k+1}.
+    Step k: update with y_k, report the filtered estimate x(t_k), predict to t_{k+1}. Any
+    model of the ``systems.model`` protocol: a linear output updates in Joseph form, a
+    measurement function h(x, u) by the extended update (``updates.measurement_update``); a
+    discrete-time model predicts through its map, a continuous one through ``transition_of``.
     Diagnostics: innovation (p,), NIS ().
     """
-    return kalman_filter(system, config, linear_update(system, config),
-                         euler_predict(system, config), "ekf")
+    return kalman_filter(system, config,
+                         measurement_update(system, config.R, use_input=config.use_input),
+                         discrete_predict(system, config), "ekf")
 
 
-def linear_update(system, config: EKFConfig) -> Callable:
-    """update(x, P, y): the Kalman update with the output C x (``linalg.joseph_update``)."""
-    C, R = jnp.asarray(system.C), jnp.asarray(config.R)
-    return lambda x, P, y: joseph_update(x, P, y, C, R)
-
-
-def euler_predict(system, config: EKFConfig) -> Callable:
-    """predict(x, P, u): x+ = F(x, u) (the Euler transition), P+ = A P A^T + Q dt with
-    A = jacfwd(F)."""
-    F = transition(model(system, config.use_input), config.dt)
-    Qd = jnp.asarray(config.Q) * config.dt
+def discrete_predict(system, config: EKFConfig) -> Callable:
+    """predict(x, P, u): x+ = F(x, u) (``transition_of``), P+ = A P A^T + Q_d with
+    A = jacfwd(F) and Q_d = ``process_covariance``."""
+    F = transition_of(system, config)
+    Qd = process_covariance(system, config)
 
     def predict(x, P, u):
         A = stage(jax.jacfwd(F)(x, u))
@@ -200,16 +214,16 @@ def euler_predict(system, config: EKFConfig) -> Callable:
 
 
 def kalman_filter(system, config: EKFConfig, update: Callable, predict: Callable, name: str,
-                  diagnostics: Callable = _diagnostics) -> Estimator:
-    """The step every Kalman-type filter here shares: ``update(x, P, y_k)`` -> (x, P, r, NIS,
-    *extra), report x(t_k), ``predict(x, P, u_k)`` -> (x, P) at t_{k+1}; ``diagnostics(r, NIS,
-    *extra)`` the per-step dict. State ``EKFState`` from (x0_hat, config.P0)."""
+                  diagnostics: Callable = innovation_diagnostics) -> Estimator:
+    """The step every Kalman-type filter here shares: ``update(x, P, y_k, u_k)`` -> (x, P, r,
+    NIS, *extra), report x(t_k), ``predict(x, P, u_k)`` -> (x, P) at t_{k+1}; ``diagnostics(r,
+    NIS, *extra)`` the per-step dict. State ``EKFState`` from (x0_hat, config.P0)."""
 
     def init(x0):
         return EKFState(x0, jnp.asarray(config.P0))
 
     def step(state, obs):
-        x, P, r, nis, *extra = stage(update(state.x, state.P, obs.y))
+        x, P, r, nis, *extra = stage(update(state.x, state.P, obs.y, obs.u))
         return (EKFState(*predict(x, P, obs.u)),
                 StepOutput(x, diagnostics(r, nis, *extra)))
 
@@ -220,8 +234,11 @@ def ekf_cd(system, config: EKFConfig) -> Estimator:
     """The continuous-discrete EKF as a plain ``Estimator``: Joseph update at each sample, the
     moment ODEs x' = f, P' = F P + P F^T + Q integrated between samples by the tableau of
     ``config.solver`` with ``config.substeps`` steps (``integrate.propagate``)."""
+    if is_discrete(system):
+        raise JaxobsError("system: the continuous-discrete EKF integrates moment ODEs and needs "
+                          "a continuous-time model, got a discrete-time one (use ekf)")
     Q = jnp.asarray(config.Q)
-    f = model(system, config.use_input)
+    f = dynamics_of(system, config.use_input)
     tab = tableau_for(config.solver)
 
     def predict(x, P, u):
@@ -233,7 +250,9 @@ def ekf_cd(system, config: EKFConfig) -> Estimator:
 
         return propagate(moments, (x, P), config.dt, tab, config.substeps)
 
-    return kalman_filter(system, config, linear_update(system, config), predict, "ekf-cd")
+    return kalman_filter(system, config,
+                         measurement_update(system, config.R, use_input=config.use_input),
+                         predict, "ekf-cd")
 
 
 # ---------------------------------------------------------------------------------------------

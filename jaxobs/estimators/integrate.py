@@ -46,6 +46,11 @@ class Tableau(NamedTuple):
 
 
 EULER = Tableau((), (), (1.0,), "euler")
+#: the classical fourth-order Runge-Kutta method (diffrax has no solver of that name)
+RK4 = Tableau((0.5, 0.5, 1.0), ((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
+              (1 / 6, 1 / 3, 1 / 3, 1 / 6), "rk4")
+#: every scheme a filter's transition or moment ODE can use: diffrax's solvers and "rk4"
+SCHEMES = (*SOLVERS, "rk4")
 
 
 def tableau_of(solver) -> Tableau:
@@ -63,10 +68,13 @@ def tableau_of(solver) -> Tableau:
     )
 
 
-def tableau_for(name: str) -> Tableau:
-    """The tableau of the solver named ``name`` (a key of ``SOLVERS``)."""
+def tableau_for(name: str, label: str = "solver") -> Tableau:
+    """The tableau of the scheme named ``name`` (one of ``SCHEMES``); ``label`` names the
+    argument in the error."""
+    if name == "rk4":
+        return RK4
     if name not in SOLVERS:
-        raise JaxobsError(f"solver: expected one of {', '.join(SOLVERS)}, got {name!r}")
+        raise JaxobsError(f"{label}: expected one of {', '.join(SCHEMES)}, got {name!r}")
     return tableau_of(SOLVERS[name]())
 
 

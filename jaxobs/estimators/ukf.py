@@ -8,10 +8,11 @@ Sigma points (Van der Merwe's scaled set, 2n+1 points) with lambda = alpha^2 (n 
 The configuration is the EKF's ``ekf.EKFConfig`` (``ekf.config_for(scenario)`` for a scenario):
 Q the process-noise intensity (per step Q dt), R the measurement covariance per sample, P0, and
 ``use_input`` (False drops the model's input term, exact when the input is zero). The transition
-is the EKF's Euler step F(x, u) = x + dt f(x, u). A step (the EKF's convention) takes the
-prediction (x_{k|k-1}, P_{k|k-1}), updates with y_k (sigma points of the prediction through h,
-+ R), reports the filtered estimate x_{k|k}, and predicts with u_k (sigma points of the filtered
-estimate through F, + Q dt). h is the system's output C x unless ``measurement`` is given.
+is the EKF's (``ekf.transition_of``: Euler by default, F(x, u) = x + dt f(x, u)). A step (the
+EKF's convention) takes the prediction (x_{k|k-1}, P_{k|k-1}), updates with y_k (sigma points
+of the prediction through h, + R), reports the filtered estimate x_{k|k}, and predicts with
+u_k (sigma points of the filtered estimate through F, + Q dt). h is the model's output (C x or
+h(x, u)) unless ``measurement`` is given.
 
 ``ukf`` is the per-seed ``Estimator`` (``base.run`` / ``base.run_batched``); ``ukf_seeds_last``
 its seeds-last layout for Monte Carlo, derived from the same step (``_batching.run.seeds_last_of``).
@@ -32,9 +33,9 @@ import numpy as np
 from jaxobs._validation import JaxobsError
 from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator
-from jaxobs.estimators.ekf import EKFConfig, kalman_filter, model
-from jaxobs.estimators.integrate import transition as integrate_transition
+from jaxobs.estimators.ekf import EKFConfig, kalman_filter, process_covariance, transition_of
 from jaxobs.estimators.linalg import joseph_update, spd_inverse, stage, symmetric
+from jaxobs.estimators.updates import output_function
 
 
 class UKFParams(NamedTuple):
@@ -72,25 +73,6 @@ def sigma_weights(n: int, params: UKFParams = UKFParams()) -> SigmaWeights:
     return SigmaWeights(tuple(wm), tuple(wc), float(np.sqrt(n + lam)))
 
 
-def check_measurement(system, measurement: Callable | None) -> Callable | None:
-    """Raise unless ``measurement`` maps (n,) to (p,); returns it (None = the output C x)."""
-    if measurement is None:
-        return None
-    n, p = system.n_states, system.n_outputs
-    try:
-        shape = jax.eval_shape(measurement, jax.ShapeDtypeStruct((n,), jnp.float64)).shape
-    except Exception as exc:  # noqa: BLE001 - report any failure to trace h as bad input
-        raise JaxobsError(f"measurement: h(x) fails on a ({n},) state: {exc}") from None
-    if tuple(shape) != (p,):
-        raise JaxobsError(f"measurement: expected h(x) of shape ({p},), got {tuple(shape)}")
-    return measurement
-
-
-def transition(system, config: EKFConfig) -> Callable:
-    """The EKF's Euler transition F(x, u) = x + dt f(x, u) (f without input if not use_input)."""
-    return integrate_transition(model(system, config.use_input), config.dt)
-
-
 # ---------------------------------------------------------------------------------------------
 # the filter (one seed; batched by vmap, or seeds last by ``_batching.run.seeds_last_of``)
 
@@ -120,7 +102,8 @@ def unscented_transform(fun: Callable, x, P, w: SigmaWeights):
 
 
 def ukf_update(x, P, y, h: Callable, R, w: SigmaWeights):
-    """Measurement update: filtered x (n,), P (n, n), innovation (p,), NIS ()."""
+    """Measurement update through h(x) (one argument): filtered x (n,), P (n, n), innovation
+    (p,), NIS ()."""
     y_hat, S, Pxy = unscented_transform(h, x, P, w)
     Sinv = spd_inverse(S + R)
     r = y - y_hat
@@ -137,18 +120,19 @@ def ukf_predict(x, P, u, F: Callable, Qd, w: SigmaWeights):
 def ukf(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
         measurement: Callable | None = None) -> Estimator:
     """The UKF as a plain ``Estimator``: state ``ekf.EKFState``; diagnostics innovation (p,),
-    NIS () as the EKF's. With the linear output (``measurement`` None) the update is the
-    Kalman update (``linalg.joseph_update``), which the unscented transform of C x equals."""
+    NIS () as the EKF's. With a linear output (the model's C x, no ``measurement``) the update
+    is the Kalman update (``linalg.joseph_update``), which the unscented transform of C x
+    equals; a measurement function (the model's h(x, u), or ``measurement=h(x)`` overriding
+    it) runs the sigma points through h. The transition is the EKF's (``ekf.transition_of``)."""
     w = sigma_weights(system.n_states, params)
-    h = check_measurement(system, measurement)
-    F = transition(system, config)
-    C, R, Qd = (jnp.asarray(system.C), jnp.asarray(config.R),
-                jnp.asarray(config.Q) * config.dt)
+    h, C = output_function(system, measurement, config.use_input)
+    F = transition_of(system, config)
+    R, Qd = jnp.asarray(config.R), process_covariance(system, config)
 
-    def update(x, P, y):
-        if h is None:
+    def update(x, P, y, u):
+        if C is not None:
             return joseph_update(x, P, y, C, R)
-        return ukf_update(x, P, y, h, R, w)
+        return ukf_update(x, P, y, lambda z: h(z, u), R, w)
 
     def predict(x, P, u):
         return ukf_predict(x, P, u, F, Qd, w)

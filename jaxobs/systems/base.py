@@ -139,7 +139,17 @@ class ControlAffineSystem(eqx.Module):
             return f
         return f + self.input_matrix(x) @ u
 
-    def output(self, x: Float[Array, " n"]) -> Float[Array, " p"]:
+    @property
+    def time(self) -> str:
+        """A control-affine system is a continuous-time model (``systems.model`` protocol)."""
+        return "continuous"
+
+    def dynamics(self, x: Float[Array, " n"], u: Float[Array, " s"]) -> Float[Array, " n"]:
+        """f(x, u) = fbar(x) + Bbar(x) u (the ``systems.model`` protocol's name)."""
+        return self.vector_field(x, u)
+
+    def output(self, x: Float[Array, " n"], u=None) -> Float[Array, " p"]:
+        """y = C x (``u`` is accepted for the ``systems.model`` protocol and unused)."""
         return self.C @ x
 
     def with_noise_maps(self, E, D) -> ControlAffineSystem:

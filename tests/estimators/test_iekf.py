@@ -10,9 +10,9 @@ from scipy.optimize import minimize
 from jaxobs import JaxobsError
 from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import run, run_batched
-from jaxobs.estimators.ekf import config_for, ekf, ekf_seeds_last
-from jaxobs.estimators.iekf import iekf, iekf_seeds_last, iekf_update
-from jaxobs.estimators.ukf import transition
+from jaxobs.estimators.ekf import config_for, ekf, ekf_seeds_last, transition_of
+from jaxobs.estimators.iekf import iekf, iekf_seeds_last
+from jaxobs.estimators.updates import extended_update
 from jaxobs.simulate import paper_scenario, simulate
 from tests.estimators.test_ukf import (
     assert_covariances_stay_positive_definite,
@@ -68,7 +68,7 @@ def test_one_iteration_is_the_ekf_with_nonlinear_measurement():
     tr = simulate(sc, 1)
     cfg = config_for(sc)
     y = np.asarray(noisy_tip(tr))[0]
-    ref = reference_ekf(transition(sc.system, cfg), end_effector, cfg.Q * sc.dt,
+    ref = reference_ekf(transition_of(sc.system, cfg), end_effector, cfg.Q * sc.dt,
                         np.asarray(cfg.R), np.asarray(cfg.P0), np.zeros(4), tr.u, y)
     got = run(iekf(sc.system, cfg, 1, measurement=end_effector), y, tr.t, tr.u)
     np.testing.assert_allclose(got.x_hat, ref, rtol=0, atol=1e-10)
@@ -90,8 +90,9 @@ def test_iterations_reach_the_map_update():
         return e @ Ri @ e + d @ Pi @ d
 
     best = minimize(objective, x_pred, method="BFGS", options={"gtol": 1e-12}).x
-    upd = jax.jit(lambda it: iekf_update(jnp.asarray(x_pred), jnp.asarray(P), jnp.asarray(y),
-                                         end_effector, None, jnp.asarray(R), it),
+    upd = jax.jit(lambda it: extended_update(jnp.asarray(x_pred), jnp.asarray(P),
+                                             jnp.asarray(y), None, lambda x, u: end_effector(x),
+                                             jnp.asarray(R), it),
                   static_argnums=0)
     x1, *_ = upd(1)
     x12, _, _, _, last = upd(12)

@@ -1,0 +1,85 @@
+"""The measurement updates of the Kalman-type filters, per seed, written once.
+
+    update = measurement_update(model, R, iterations=1)     # (x, P, y, u) -> (x+, P+, r, NIS, step)
+
+- linear output y = C x (``model.C`` not None): the Kalman update in Joseph form
+  (``linalg.joseph_update``); iterating changes nothing, so it is done once;
+- a measurement function h(x, u): the extended update, Gauss-Newton on
+  |y - h(x)|^2_{R^-1} + |x - x_pred|^2_{P^-1} from x_0 = x_pred (Bell & Cathey 1993), with
+  H_i = dh/dx(x_i) (``jax.jacfwd``) and each iterate the Joseph update of the prediction with the
+  linearized measurement y - h(x_i) + H_i x_i. One iteration is the EKF's update; more are the
+  iterated EKF's. The innovation and NIS reported are those at the prediction (iteration 0).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from jaxobs._validation import JaxobsError
+from jaxobs.estimators.integrate import check_positive_int
+from jaxobs.estimators.linalg import joseph_update, stage
+
+
+def check_measurement(model, measurement: Callable | None) -> Callable | None:
+    """``measurement`` h(x) as h(x, u) after checking it maps (n,) to (p,); None stays None
+    (the model's own output)."""
+    if measurement is None:
+        return None
+    n, p = model.n_states, model.n_outputs
+    try:
+        shape = jax.eval_shape(measurement, jax.ShapeDtypeStruct((n,), jnp.float64)).shape
+    except Exception as exc:  # noqa: BLE001 - report any failure to trace h as bad input
+        raise JaxobsError(f"measurement: h(x) fails on a ({n},) state: {exc}") from None
+    if tuple(shape) != (p,):
+        raise JaxobsError(f"measurement: expected h(x) of shape ({p},), got {tuple(shape)}")
+    return lambda x, u: measurement(x)
+
+
+def output_function(model, measurement: Callable | None = None,
+                    use_input: bool = True) -> tuple[Callable, jax.Array | None]:
+    """(h(x, u), C or None): the output the filters update with. ``measurement`` h(x)
+    overrides the model's (then C is None); a linear model output gives its C."""
+    h = check_measurement(model, measurement)
+    if h is not None:
+        return h, None
+    C = getattr(model, "C", None)
+    return (lambda x, u: model.output(x, u if use_input else None)), (
+        None if C is None else jnp.asarray(C))
+
+
+def extended_update(x, P, y, u, h: Callable, R, iterations: int = 1):
+    """Iterated extended update of N(x (n,), P (n, n)) with y (p,) = h(x, u) + v, v ~ N(0, R):
+    (x+, P+, innovation (p,), NIS (), max |x_N - x_{N-1}| ())."""
+    x_i = x
+    for i in range(iterations):
+        hx, H = h(x_i, u), stage(jax.jacfwd(lambda z: h(z, u))(x_i))
+        x_next, P_i, r_i, nis_i = joseph_update(x, P, y - hx + H @ x_i, H, R)
+        if i == 0:
+            r, nis = y - hx, nis_i
+        step = jnp.max(jnp.abs(x_next - x_i))
+        x_i = x_next
+    return x_i, P_i, r, nis, step
+
+
+def measurement_update(model, R, iterations: int = 1, *,
+                       measurement: Callable | None = None, use_input: bool = True) -> Callable:
+    """update(x, P, y, u) -> (x+, P+, innovation, NIS, last Gauss-Newton step size) for
+    ``model``'s output (module docstring); R (p, p) the measurement covariance."""
+    iterations = check_positive_int("iterations", iterations)
+    h, C = output_function(model, measurement, use_input)
+    R = jnp.asarray(R)
+
+    if C is not None:
+        def linear(x, P, y, u):
+            x_new, P_new, r, nis = joseph_update(x, P, y, C, R)
+            return x_new, P_new, r, nis, jnp.zeros((), dtype=x.dtype)
+
+        return linear
+
+    def extended(x, P, y, u):
+        return extended_update(x, P, y, u, h, R, iterations)
+
+    return extended
