@@ -1,4 +1,5 @@
-"""Systems: control-affine models and their (N)LPV embeddings as pure JAX pytrees."""
+"""Systems: general state-space models, control-affine models and their (N)LPV embeddings, as
+pure JAX pytrees."""
 
 from jaxobs.systems.base import (
     ControlAffineSystem,
@@ -6,6 +7,7 @@ from jaxobs.systems.base import (
     ParameterMatrix,
     QuasiLPVEmbedding,
 )
+from jaxobs.systems.model import StateSpaceModel
 from jaxobs.systems.two_link_arm import (
     ArmParams,
     arm_nlpv,
@@ -19,6 +21,7 @@ __all__ = [
     "NLPVEmbedding",
     "ParameterMatrix",
     "QuasiLPVEmbedding",
+    "StateSpaceModel",
     "arm_nlpv",
     "arm_quasi_lpv",
     "two_link_arm",

@@ -36,7 +36,27 @@ def _zero_input(t):
     return jnp.zeros((0,))
 
 
-class ControlAffineSystem(eqx.Module):
+class ModelSizes(eqx.Module):
+    """The sizes every model reads off its noise maps E (n, q), D (p, q) and input names."""
+
+    @property
+    def n_states(self) -> int:
+        return self.E.shape[0]
+
+    @property
+    def n_outputs(self) -> int:
+        return self.D.shape[0]
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def n_noises(self) -> int:
+        return self.E.shape[1]
+
+
+class ControlAffineSystem(ModelSizes):
     """x' = drift(x) + input_matrix(x) u + E w,  y = C x + D w.
 
     Attributes:
@@ -115,22 +135,6 @@ class ControlAffineSystem(eqx.Module):
             input_names = tuple(f"u{i + 1}" for i in range(s))
         self.input_names = tuple(input_names)
         self.name = name
-
-    @property
-    def n_states(self) -> int:
-        return self.C.shape[1]
-
-    @property
-    def n_outputs(self) -> int:
-        return self.C.shape[0]
-
-    @property
-    def n_inputs(self) -> int:
-        return len(self.input_names)
-
-    @property
-    def n_noises(self) -> int:
-        return self.E.shape[1]
 
     def vector_field(self, x: Float[Array, " n"], u: Float[Array, " s"]) -> Float[Array, " n"]:
         """fbar(x) + Bbar(x) u; ``u`` may be empty for an autonomous system."""

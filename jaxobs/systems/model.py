@@ -34,11 +34,12 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from jaxobs._validation import JaxobsError, check_choice
+from jaxobs.systems.base import ModelSizes
 
 TIMES = ("continuous", "discrete")
 
 
-class StateSpaceModel(eqx.Module):
+class StateSpaceModel(ModelSizes):
     """x' = f(x, u) (or x_{k+1} = F(x_k, u_k)) + E w,  y = h(x, u) + D w (module docstring).
 
     Attributes:
@@ -108,22 +109,6 @@ class StateSpaceModel(eqx.Module):
         self.state_names = _names("state_names", state_names, n, "x")
         self.input_names = _names("input_names", input_names, s, "u")
         self.name = name
-
-    @property
-    def n_states(self) -> int:
-        return self.E.shape[0]
-
-    @property
-    def n_outputs(self) -> int:
-        return self.D.shape[0]
-
-    @property
-    def n_inputs(self) -> int:
-        return len(self.input_names)
-
-    @property
-    def n_noises(self) -> int:
-        return self.E.shape[1]
 
     def output(self, x: Float[Array, " n"], u: Float[Array, " s"] | None = None):
         """h(x, u) (p,); u None means no input (zeros)."""
