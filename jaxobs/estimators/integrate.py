@@ -101,26 +101,35 @@ def _combine(y, dt, weights, ks):
     return jax.tree_util.tree_map(comb, y, *[k for _, k in terms])
 
 
-def rk_step(vf: Callable, y, dt: float, tab: Tableau):
+def rk_step(vf: Callable, y, dt: float, tab: Tableau, *, stage_all: bool = True):
     """One explicit Runge-Kutta step of the autonomous y' = vf(y) (y any pytree of arrays).
 
     Stages that the result does not use (the first-same-as-last stage of Tsit5, Dopri5) are
-    skipped."""
+    skipped. ``stage_all`` False leaves unmarked the stage derivatives that only the result
+    uses (Euler's one stage, an RK method's last): read once, a stage boundary there would only
+    add a stage to the fast path (the arm's EKF: one more materialized Jacobian per step)."""
     need = _needed_stages(tab)
-    ks = [stage(vf(y))]
+    later = [any(need[j] and tab.a[j - 1][i] != 0 for j in range(i + 1, len(tab.b)))
+             for i in range(len(tab.b))]
+
+    def mark(i, k):
+        return stage(k) if stage_all or later[i] else k
+
+    ks = [mark(0, vf(y))]
     for i in range(1, len(tab.b)):
         if not need[i]:
             ks.append(None)
             continue
-        ks.append(stage(vf(_combine(y, dt, tab.a[i - 1], ks))))
+        ks.append(mark(i, vf(_combine(y, dt, tab.a[i - 1], ks))))
     return _combine(y, dt, tab.b, ks)
 
 
 def propagate(vf: Callable, y, dt: float, tab: Tableau = EULER, substeps: int = 1):
-    """``substeps`` Runge-Kutta steps of size dt / substeps of y' = vf(y) (unrolled)."""
+    """``substeps`` Runge-Kutta steps of size dt / substeps of y' = vf(y) (unrolled); every
+    stage derivative marked (``rk_step``) except those only the last step's result reads."""
     h = dt / substeps
-    for _ in range(substeps):
-        y = rk_step(vf, y, h, tab)
+    for i in range(substeps):
+        y = rk_step(vf, y, h, tab, stage_all=i < substeps - 1)
     return y
 
 

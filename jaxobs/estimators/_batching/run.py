@@ -15,6 +15,7 @@ seeds-first arrays, (S, N+1, p) in and (S, N+1, n) out, so it is a drop-in for
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -22,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxobs.estimators._batching import entrywise as EW
-from jaxobs.estimators._batching.fusion import staged
+from jaxobs.estimators._batching import entries as B
+from jaxobs.estimators._batching.fusion import MAX_STACK, stack_rows, staged
 from jaxobs.estimators.base import (
     EstimateResult,
     Estimator,
@@ -52,33 +54,156 @@ def staged_step(raw_step: Callable, cache: dict, *args):
     return cache[key](*args)
 
 
+class StateLayout(NamedTuple):
+    """The packed seeds-last state of ``seeds_last_of`` on the CPU backend.
+
+    ``rep[k]``: the flat state entry whose value entry k always has (itself, or an entry the
+    step's output shares it with: the mirrored half of a ``symmetric`` covariance, which the init
+    state shares too); ``slot[k]``: (chunk, row) of entry k's value in the packed state, a tuple
+    of (<= ``MAX_STACK``, S) arrays, chunks per state leaf (a chunk mixing a cheap leaf with an
+    expensive one can be split over threads by XLA:CPU: ``fusion``, fact 3)."""
+
+    treedef: object
+    shapes: tuple[tuple[int, ...], ...]
+    dtypes: tuple
+    rep: tuple[int, ...]
+    slot: tuple[tuple[int, int], ...]
+
+    def pack(self, entries, n_seeds: int) -> tuple:
+        """Flat state entries ((S,) arrays or constants) -> the packed chunks."""
+        chunks = []
+        for leaf, keep in enumerate(_kept(self)):
+            chunks += stack_rows([B.materialize_entry(entries[k], n_seeds, self.dtypes[leaf])
+                                  for k in keep])
+        return tuple(chunks)
+
+    def unpack(self, chunks) -> list:
+        """The packed chunks -> the flat state entries ((S,) arrays)."""
+        rows: list = []
+        for k, r in enumerate(self.rep):  # r <= k: an entry's representative comes first
+            c, i = self.slot[r]
+            rows.append(chunks[c][i] if r == k else rows[r])
+        return rows
+
+    def tree(self, flat: list):
+        """Flat entries -> the state pytree of object arrays of entries."""
+        leaves, start = [], 0
+        for shape in self.shapes:
+            size = int(np.prod(shape, dtype=int))
+            leaves.append(EW.entries_of(list(flat[start:start + size])).reshape(shape))
+            start += size
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
+def _kept(layout: StateLayout) -> list[list[int]]:
+    """For each state leaf, its flat entries that are stored (their own representative)."""
+    out, start = [], 0
+    for shape in layout.shapes:
+        size = int(np.prod(shape, dtype=int))
+        out.append([k for k in range(start, start + size) if layout.rep[k] == k])
+        start += size
+    return out
+
+
+def _flat_entries(tree) -> list:
+    leaves = jax.tree_util.tree_leaves(tree, is_leaf=lambda a: isinstance(a, np.ndarray))
+    return [e for leaf in leaves for e in np.ravel(leaf)]
+
+
+def _same(a, b) -> bool:
+    return a is b or (B.is_const(a) and B.is_const(b) and a == b)
+
+
+def state_layout(est: Estimator, run: Callable, specs: tuple) -> StateLayout:
+    """The packing of ``est``'s seeds-last state: entries the step's output always shares
+    (checked on the init state too, and again on a shared input) are stored once, the rest in
+    chunks of ``MAX_STACK`` rows (``fusion``, fact 2). Traces the entrywise step twice, on two
+    seeds (no compilation)."""
+    state_spec = specs[0]
+    leaves, treedef = jax.tree_util.tree_flatten(state_spec)
+    base = StateLayout(treedef, tuple(tuple(a.shape) for a in leaves),
+                       tuple(a.dtype for a in leaves), (), ())
+    size = sum(int(np.prod(s, dtype=int)) for s in base.shapes)
+    with_seeds = [jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct((*a.shape, 2), a.dtype), s) for s in specs]
+
+    def outputs(rep, arrays):
+        flat = _flat_entries(jax.tree_util.tree_map(EW.entries_of, arrays[0]))
+        state = base.tree([flat[r] for r in rep])
+        out = run(state, *[jax.tree_util.tree_map(EW.entries_of, a) for a in arrays[1:]])
+        return _flat_entries(out[0])
+
+    def sharing(rep):
+        found = []
+
+        def trace(arrays):
+            found.append(outputs(rep, arrays))
+            return 0.0
+
+        jax.eval_shape(trace, with_seeds)
+        return found[0]
+
+    identity = tuple(range(size))
+    out = sharing(identity)
+    first: dict = {}
+    rep = [first.setdefault(id(e), k) if not B.is_const(e) else k for k, e in enumerate(out)]
+    init = []
+    jax.eval_shape(lambda x0: init.append(_flat_entries(EW.entrywise(est.init, jax.ShapeDtypeStruct(
+        x0.shape[:-1], x0.dtype))(EW.entries_of(x0)))) or 0.0,
+        jax.ShapeDtypeStruct((est.n_states, 2), jnp.float64))
+    rep = tuple(r if _same(init[0][k], init[0][r]) else k for k, r in enumerate(rep))
+    if rep != identity:
+        again = sharing(rep)
+        if not all(_same(again[k], again[r]) for k, r in enumerate(rep)):
+            rep = identity
+    slot: dict = {}
+    chunk = 0
+    for keep in _kept(base._replace(rep=rep)):
+        for i, k in enumerate(keep):
+            slot[k] = (chunk + i // MAX_STACK, i % MAX_STACK)
+        chunk += -(-len(keep) // MAX_STACK)
+    return base._replace(rep=rep, slot=tuple(slot.get(k, (-1, -1)) for k in range(size)))
+
+
 def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> SeedsLastEstimator:
     """The seeds-last estimator derived from a per-seed ``Estimator``: one transformation for
     every filter.
 
-    The state is the per-seed state with the seeds as a last axis on every leaf (init: the
-    same start for every seed). ``step`` evaluates the per-seed step's jaxpr entry by entry
-    (``entrywise``: small products unrolled, constants and zeros folded, what it does not
-    cover under ``vmap`` over the seeds equation by equation) and runs it through the fusion
-    plan of ``fusion.staged`` (on the CPU backend; elsewhere ``vmap`` of the step). A missing
-    input (u None) is a zero input, folded away. ``notes``: given, or the primitives that fall
-    back to ``vmap`` (``_entrywise.uncovered`` of the step, traced once here).
+    ``step`` evaluates the per-seed step's jaxpr entry by entry (``entrywise``: small products
+    unrolled, constants and zeros folded, what it does not cover under ``vmap`` over the seeds
+    equation by equation) and runs it through the fusion plan of ``fusion.staged``, with the
+    state packed (``state_layout``: entries the step keeps equal stored once, in chunks of
+    ``MAX_STACK`` rows); on any other backend than CPU, ``vmap`` of the step, the state the
+    per-seed state with the seeds as a last axis on every leaf. Init: the same start for every
+    seed. A missing input (u None) is a zero input, folded away. ``notes``: given, or the
+    primitives that fall back to ``vmap`` (``entrywise.uncovered`` of the step, traced once).
     """
     def per_seed(state, y, u, t):
         return est.step(state, Observation(t, y, u))
 
-    def raw(state, y, u, t):
-        spec = [jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape[:-1], a.dtype), v)
-                for v in (state, y)]
-        run = EW.entrywise(per_seed, *spec, jax.ShapeDtypeStruct((est.n_inputs,), y.dtype),
-                           jax.ShapeDtypeStruct((), y.dtype))
+    layouts: dict = {}
+
+    def layout_for(dtype) -> tuple[Callable, StateLayout]:
+        """The entrywise step and the state layout, for per-seed arguments of ``dtype``."""
+        key = str(dtype)
+        if key not in layouts:
+            specs = (jax.eval_shape(est.init, jax.ShapeDtypeStruct((est.n_states,), dtype)),
+                     *(jax.ShapeDtypeStruct(s, dtype) for s in
+                       ((est.n_outputs,), (est.n_inputs,), ())))
+            run = EW.entrywise(per_seed, *specs)
+            layouts[key] = run, state_layout(est, run, specs)
+        return layouts[key]
+
+    def raw(chunks, y, u, t):
+        run, layout = layout_for(y.dtype)
         n_seeds = y.shape[-1]
         u_e = np.zeros(est.n_inputs) if u is None else EW.shared_entries(u, n_seeds)
-        out = run(jax.tree_util.tree_map(EW.entries_of, state), EW.entries_of(y), u_e,
-                  EW.shared_entries(t, n_seeds))
-        return jax.tree_util.tree_map(
+        state, out = run(layout.tree(layout.unpack(chunks)), EW.entries_of(y), u_e,
+                         EW.shared_entries(t, n_seeds))
+        out = jax.tree_util.tree_map(
             lambda e: EW.array_of(e, n_seeds), out,
             is_leaf=lambda a: isinstance(a, np.ndarray) and a.dtype == object)
+        return layout.pack(_flat_entries(state), n_seeds), out
 
     def vmapped_step(state, y, u, t):
         uu = jnp.zeros(est.n_inputs, y.dtype) if u is None else u
@@ -87,8 +212,12 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
     cache: dict = {}
 
     def init(x0, n_seeds):
-        return jax.tree_util.tree_map(
+        state = jax.tree_util.tree_map(
             lambda a: jnp.broadcast_to(a[..., None], (*a.shape, n_seeds)), est.init(x0))
+        if jax.default_backend() != "cpu":
+            return state
+        return layout_for(x0.dtype)[1].pack(_flat_entries(
+            jax.tree_util.tree_map(EW.entries_of, state)), n_seeds)
 
     def step(state, obs):
         if jax.default_backend() != "cpu":
