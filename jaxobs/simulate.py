@@ -260,7 +260,7 @@ def seeds_last_field(system: ControlAffineSystem, n_seeds: int) -> Callable:
     vf = jax.vmap(system.vector_field, in_axes=(1, None), out_axes=1)
     if jax.default_backend() != "cpu":
         return vf
-    from jaxobs.estimators._batching.fusion import staged
+    from jaxobs._fastpath.fusion import staged
 
     return staged(vf, jax.ShapeDtypeStruct((system.n_states, n_seeds), jnp.float64),
                   jax.ShapeDtypeStruct((system.n_inputs,), jnp.float64))

@@ -10,9 +10,10 @@ import pytest
 
 from jaxobs.estimators import ekf as E
 from jaxobs.estimators import iekf as IE
+from jaxobs.estimators import mhe as MH
 from jaxobs.estimators import nlpv as NL
 from jaxobs.estimators import ukf as UK
-from jaxobs.estimators.base import run_batched
+from jaxobs.estimators.base import run, run_batched
 from jaxobs.simulate import Scenario, paper_scenario, simulate
 from jaxobs.study.montecarlo import montecarlo, prepare_estimator, run_estimator_on_truth
 from jaxobs.systems.base import ControlAffineSystem, NLPVEmbedding
@@ -121,11 +122,20 @@ def test_every_construct_through_the_nlpv_observer():
 
 
 def test_every_construct_through_the_mhe():
-    """The MHE batches its windows by vmap of its own per-seed solve (jaxobs.estimators.mhe)."""
+    """The MHE batches its windows by vmap of its own per-seed solve (jaxobs.estimators.mhe):
+    montecarlo's batched run equals each seed run alone by the per-seed ``Estimator``."""
     sc = scenario(every_construct)
     tr = simulate(sc, 2)
-    _, x_hat, _ = run_estimator_on_truth("mhe", sc, tr.t, tr.y, tr.u, mhe_dt=0.04, horizon=3)
+    t_hat, x_hat, _ = run_estimator_on_truth("mhe", sc, tr.t, tr.y, tr.u, mhe_dt=0.04,
+                                             horizon=3)
     assert x_hat.shape == (2, 4, 2) and np.all(np.isfinite(x_hat))
+    config = MH.noise_model_config(sc, 0.04, horizon=3)
+    idx = MH.mhe_sample_indices(tr.t, 0.04)
+    np.testing.assert_allclose(t_hat, np.asarray(tr.t)[idx], rtol=0, atol=0)
+    per_seed = MH.make_mhe(sc.system, config, sc.dt)
+    for i in range(2):
+        one = run(per_seed, tr.y[i], tr.t, tr.u).x_hat
+        np.testing.assert_allclose(x_hat[i], np.asarray(one)[idx], rtol=0, atol=1e-10)
 
 
 def test_montecarlo_reports_the_fallback():

@@ -98,10 +98,10 @@ def test_entrywise_jacobian_matches_finite_differences():
                                    transition(jnp.asarray(X[:, s]), u), rtol=0, atol=1e-15)
 
 
-def _scan_states(est_step, state0, y, u, t):
+def _scan_states(est_step, state0, y, u, t, state_of=lambda s: s):
     def body(state, obs):
         state, out = est_step(state, obs)
-        return state, (out.x_hat, state.P)
+        return state, (out.x_hat, state_of(state).P)
 
     return jax.lax.scan(body, state0, Observation(t, y, u))[1]
 
@@ -124,7 +124,8 @@ def test_paper_scenario_15000_steps_covariance_and_errors():
 
     def fast_scan(y):
         state0 = fast.init(jnp.zeros(4), y.shape[0])
-        xs, Ps = _scan_states(fast.step, state0, jnp.moveaxis(y, 0, -1), None, tr.t)
+        xs, Ps = _scan_states(fast.step, state0, jnp.moveaxis(y, 0, -1), None, tr.t,
+                              fast.state_of)
         return jnp.moveaxis(xs, -1, 0), Ps  # Ps (N+1, 4, 4, S)
 
     x_hat, Ps = jax.jit(fast_scan)(tr.y)

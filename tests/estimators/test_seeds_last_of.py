@@ -85,3 +85,23 @@ def test_derived_equals_per_seed(seed, name):
         np.testing.assert_allclose(fast.diagnostics[key], val, rtol=1e-9, atol=1e-10)
     one = run(plain, y[1], t, u, x0)
     np.testing.assert_allclose(fast.x_hat[1], one.x_hat, rtol=0, atol=1e-10)
+
+
+def test_other_backends_run_vmap_of_the_step(monkeypatch):
+    """Off the CPU backend the derived step is ``vmap`` of the per-seed step on the unpacked
+    state (no XLA:CPU fusion plan, no packed layout): the same numbers."""
+    system, h = random_model(2)
+    n, p = system.n_states, system.n_outputs
+    cfg = E.ekf_config(system, 0.01, 0.05 * np.eye(n), 0.1 * np.eye(p), 0.5 * np.eye(n))
+    plain = E.ekf(system, cfg)
+    t, y, u = data(system, 2, steps=10)
+    derived = seeds_last_of(plain, notes=())
+    packed = derived.init(jnp.zeros(n), 3)  # on CPU: P's mirrored half stored once
+    assert sum(c.shape[0] for c in packed) == n + n * (n + 1) // 2
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    state = derived.init(jnp.zeros(n), 3)
+    assert jax.tree_util.tree_structure(state) == jax.tree_util.tree_structure(
+        plain.init(jnp.zeros(n)))  # the per-seed state, seeds last
+    fast = run_seeds_last(derived, y, t, u)
+    np.testing.assert_allclose(fast.x_hat, run_batched(plain, y, t, u).x_hat, rtol=0,
+                               atol=1e-12)

@@ -5,7 +5,8 @@
 - ``entrywise``: a per-seed jaxpr evaluated entry by entry on (S,) arrays, constants folded,
   with rules for the small fixed-size linear algebra and control flow; any other equation
   under ``vmap`` over the seeds;
-- ``entries``: the constant-folding arithmetic of those entries;
-- ``fusion``: the XLA:CPU scheduling (``staged``), applied on the CPU backend only, with the
-  compiler facts it rests on; ``trig``: vectorized float64 sin/cos for it.
+- ``entries``: the constant-folding arithmetic of those entries.
+
+The XLA:CPU scheduling (``staged``, with the compiler facts it rests on) is
+``jaxobs._fastpath.fusion``, applied on the CPU backend only.
 """

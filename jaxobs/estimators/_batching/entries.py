@@ -113,8 +113,3 @@ def materialize_entry(a, n_seeds: int, dtype):
         return jnp.full((n_seeds,), a, dtype=dtype)
     return a
 
-
-def is_concrete(x) -> bool:
-    """True for a value known at trace time (numpy, a Python number, a non-traced jax array)."""
-    return isinstance(x, (np.ndarray, np.number, Number)) or (
-        isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer))

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxobs._fastpath.fusion import is_concrete
 from jaxobs.estimators._batching import entries as B
 
 
@@ -97,7 +98,7 @@ def entrywise(fun: Callable, *example_args) -> Callable:
     """
     closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*example_args)
     out_tree = jax.tree_util.tree_structure(out_shape)
-    consts = [_const(np.asarray(c)) if B.is_concrete(c) else c for c in closed.consts]
+    consts = [_const(np.asarray(c)) if is_concrete(c) else c for c in closed.consts]
 
     def run(*args, notes: set | None = None):
         leaves = jax.tree_util.tree_leaves(args, is_leaf=lambda a: isinstance(a, np.ndarray))

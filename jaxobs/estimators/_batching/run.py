@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxobs.estimators._batching import entrywise as EW
+from jaxobs._fastpath.fusion import MAX_STACK, stack_rows, staged
 from jaxobs.estimators._batching import entries as B
-from jaxobs.estimators._batching.fusion import MAX_STACK, stack_rows, staged
+from jaxobs.estimators._batching import entrywise as EW
 from jaxobs.estimators.base import (
     EstimateResult,
     Estimator,
@@ -38,9 +38,12 @@ class SeedsLastEstimator(Estimator):
     """``base.Estimator``'s fields with ``init(x0_hat (n,), n_seeds) -> state`` and
     ``step(state, Observation) -> (state, out)`` on seeds-last arrays (module docstring).
     ``notes``: one line per part of the step that runs under ``vmap`` over the seeds instead of
-    entry by entry (a model the fast path does not cover), for a run's diagnostics."""
+    entry by entry (a model the fast path does not cover), for a run's diagnostics.
+    ``state_of(state)``: the per-seed state pytree with the seeds as a last axis on every leaf
+    (the carried state may be packed: ``StateLayout``)."""
 
     notes: tuple[str, ...] = eqx.field(static=True, default=())
+    state_of: Callable = eqx.field(static=True, default=lambda state: state)
 
 
 def staged_step(raw_step: Callable, cache: dict, *args):
@@ -224,6 +227,16 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
             return vmapped_step(state, obs.y, obs.u, obs.t)
         return staged_step(raw, cache, state, obs.y, obs.u, obs.t)
 
+    def state_of(state):
+        if jax.default_backend() != "cpu":
+            return state
+        layout = layout_for(state[0].dtype)[1]
+        n_seeds = state[0].shape[-1]
+        leaves = jax.tree_util.tree_leaves(layout.tree(layout.unpack(state)),
+                                           is_leaf=lambda a: isinstance(a, np.ndarray))
+        return jax.tree_util.tree_unflatten(layout.treedef, [
+            EW.array_of(e, n_seeds, d) for e, d in zip(leaves, layout.dtypes, strict=True)])
+
     if notes is None:
         x0 = jnp.zeros(est.n_states)
         s0 = jax.eval_shape(est.init, x0)
@@ -232,7 +245,7 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
                            jax.ShapeDtypeStruct((), jnp.float64))
         notes = () if why is None else (f"step: {why}",)
     return SeedsLastEstimator(init, step, est.n_states, est.n_outputs, est.n_inputs, est.name,
-                              notes)
+                              notes, state_of)
 
 
 # steps per block of the seeds-first <-> seeds-last transposes; measured on the arm's EKF at

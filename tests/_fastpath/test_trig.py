@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxobs.estimators._batching import fusion as B
-from jaxobs.estimators._batching import trig as _trig
+from jaxobs._fastpath import fusion as B
+from jaxobs._fastpath import trig as _trig
 
 
 def ulps(got, want):

@@ -1,8 +1,10 @@
 """The XLA:CPU scheduling of the fast path: a jaxpr re-evaluated with a fusion plan (``staged``).
 
-Applied on the CPU backend only (``run.seeds_last_of``; any other backend runs ``vmap`` of the
-step). Measured with jax and jaxlib 0.10.2 on XLA:CPU (2-core AMD EPYC, AVX2); what the compiled
-HLO of an EKF step showed (``jit(f).lower(x).compile().as_text()``), the facts the plan rests on:
+Applied on the CPU backend only: ``jaxobs.estimators._batching.run.seeds_last_of`` and
+``jaxobs.simulate.seeds_last_field`` check ``jax.default_backend()`` and run ``vmap``
+elsewhere. Measured with jax and jaxlib 0.10.2 on XLA:CPU (2-core AMD EPYC, AVX2); what the
+compiled HLO of an EKF step showed (``jit(f).lower(x).compile().as_text()``), the facts the
+plan rests on:
 
 1. XLA:CPU fuses every producer into each of its consumers, recomputing it per consumer and per
    element of a broadcast (``jacfwd`` broadcasts the primal values over the tangent directions:
@@ -12,7 +14,9 @@ HLO of an EKF step showed (``jit(f).lower(x).compile().as_text()``), the facts t
    expensive operations (transcendentals, divisions, square roots; those of one kind stacked
    into one operation) is computed inside one, once per seed.
 2. A concatenate of more than ``MAX_STACK`` = 8 operands is no longer fused into one loop (one
-   kernel per operand): stage results are stacked in chunks of 8 (``stack_rows``).
+   kernel per operand): stage results are stacked in chunks of 8 (``stack_rows``), and so is
+   the state a seeds-last step carries (``run.StateLayout``: the arm's EKF wrote its 16 P
+   entries through one concatenate, ten separate kernels per step).
 3. An elementwise loop with enough arithmetic per byte is split over threads; for one
    seed-step's (k, S) arrays that costs more than it saves (the UKF: 289 against 302 ns per
    seed-step, 308 against 453 ns of CPU time on 2 cores). XLA never splits a loop that may
@@ -31,16 +35,22 @@ On another backend or jax version these facts need measuring again (``benchmarks
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from numbers import Number
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxobs.estimators._batching.entries import is_concrete
-from jaxobs.estimators._batching.trig import cis
+from jaxobs._fastpath.trig import cis
 
 MAX_STACK = 8  # XLA:CPU fuses a concatenate of at most 8 operands into one loop
+
+
+def is_concrete(x) -> bool:
+    """True for a value known at trace time (numpy, a Python number, a non-traced jax array)."""
+    return isinstance(x, (np.ndarray, np.number, Number)) or (
+        isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer))
 
 
 def _dot_as_sums(lhs, rhs, dimension_numbers, preferred_element_type=None, **_):

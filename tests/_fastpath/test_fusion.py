@@ -1,11 +1,11 @@
-"""The fusion plan of ``_batching.fusion.staged``: values, how stage results reach later stages."""
+"""The fusion plan of ``_fastpath.fusion.staged``: values, how stage results reach later stages."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxobs.estimators._batching import fusion as B
+from jaxobs._fastpath import fusion as B
 
 
 def two_levels(x):

@@ -9,7 +9,7 @@ cos were about a third of a step.
 The scheme is fdlibm's: reduce x = k pi/2 + r with |r| <= pi/4 by a three-part Cody-Waite
 constant (exact products for |k| < 2^20), evaluate fdlibm's ``__kernel_sin`` and
 ``__kernel_cos`` polynomials on r and pick by the quadrant k mod 4. Measured against numpy's
-libm: at most 1 ulp apart for |x| <= 1e3, 2 ulp near 1e5 (``tests/estimators/test_trig.py``);
+libm: at most 1 ulp apart for |x| <= 1e3, 2 ulp near 1e5 (``tests/_fastpath/test_trig.py``);
 sin(-0.0) is +0.0 here. Arguments of magnitude ``LIMIT`` or more, NaN and infinities are not
 reduced accurately by this scheme: when any element of the array has one, the whole array goes
 to ``lax.sin`` / ``lax.cos`` instead (one ``lax.cond`` per call), so a diverged seed costs
