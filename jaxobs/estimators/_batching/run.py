@@ -117,11 +117,16 @@ def _same(a, b) -> bool:
     return a is b or (B.is_const(a) and B.is_const(b) and a == b)
 
 
-def state_layout(est: Estimator, run: Callable, specs: tuple) -> StateLayout:
-    """The packing of ``est``'s seeds-last state: entries the step's output always shares
-    (checked on the init state too, and again on a shared input) are stored once, the rest in
-    chunks of ``MAX_STACK`` rows (``fusion``, fact 2). Traces the entrywise step twice, on two
-    seeds (no compilation)."""
+def state_layout(est: Estimator, run: Callable, specs: tuple,
+                 notes: set | None = None) -> StateLayout:
+    """The packing of ``est``'s seeds-last state: entries the step's output shares (the same
+    entry object, on distinct input entries; checked on the init state too) are stored once,
+    the rest in chunks of ``MAX_STACK`` rows (``fusion``, fact 2). Traces the entrywise step
+    once, on two seeds (no compilation); ``notes`` collects what it runs under ``vmap``.
+
+    Sharing found on distinct inputs holds on any input: an output entry is an input entry, a
+    constant or the result of one equation, and two positions that hold the same one take it
+    from the same place whatever the inputs are (the derived step checks it as it traces)."""
     state_spec = specs[0]
     leaves, treedef = jax.tree_util.tree_flatten(state_spec)
     base = StateLayout(treedef, tuple(tuple(a.shape) for a in leaves),
@@ -130,24 +135,15 @@ def state_layout(est: Estimator, run: Callable, specs: tuple) -> StateLayout:
     with_seeds = [jax.tree_util.tree_map(
         lambda a: jax.ShapeDtypeStruct((*a.shape, 2), a.dtype), s) for s in specs]
 
-    def outputs(rep, arrays):
-        flat = _flat_entries(jax.tree_util.tree_map(EW.entries_of, arrays[0]))
-        state = base.tree([flat[r] for r in rep])
-        out = run(state, *[jax.tree_util.tree_map(EW.entries_of, a) for a in arrays[1:]])
+    def outputs(arrays):
+        state = base.tree(_flat_entries(jax.tree_util.tree_map(EW.entries_of, arrays[0])))
+        out = run(state, *[jax.tree_util.tree_map(EW.entries_of, a) for a in arrays[1:]],
+                  notes=notes)
         return _flat_entries(out[0])
 
-    def sharing(rep):
-        found = []
-
-        def trace(arrays):
-            found.append(outputs(rep, arrays))
-            return 0.0
-
-        jax.eval_shape(trace, with_seeds)
-        return found[0]
-
-    identity = tuple(range(size))
-    out = sharing(identity)
+    found: list = []
+    jax.eval_shape(lambda arrays: found.append(outputs(arrays)) or 0.0, with_seeds)
+    out = found[0]
     first: dict = {}
     rep = [first.setdefault(id(e), k) if not B.is_const(e) else k for k, e in enumerate(out)]
     init = []
@@ -155,10 +151,6 @@ def state_layout(est: Estimator, run: Callable, specs: tuple) -> StateLayout:
         x0.shape[:-1], x0.dtype))(EW.entries_of(x0)))) or 0.0,
         jax.ShapeDtypeStruct((est.n_states, 2), jnp.float64))
     rep = tuple(r if _same(init[0][k], init[0][r]) else k for k, r in enumerate(rep))
-    if rep != identity:
-        again = sharing(rep)
-        if not all(_same(again[k], again[r]) for k, r in enumerate(rep)):
-            rep = identity
     slot: dict = {}
     chunk = 0
     for keep in _kept(base._replace(rep=rep)):
@@ -186,15 +178,15 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
 
     layouts: dict = {}
 
-    def layout_for(dtype) -> tuple[Callable, StateLayout]:
+    def layout_for(dtype, notes: set | None = None) -> tuple[Callable, StateLayout]:
         """The entrywise step and the state layout, for per-seed arguments of ``dtype``."""
-        key = str(dtype)
+        key = np.dtype(dtype).name
         if key not in layouts:
             specs = (jax.eval_shape(est.init, jax.ShapeDtypeStruct((est.n_states,), dtype)),
                      *(jax.ShapeDtypeStruct(s, dtype) for s in
                        ((est.n_outputs,), (est.n_inputs,), ())))
             run = EW.entrywise(per_seed, *specs)
-            layouts[key] = run, state_layout(est, run, specs)
+            layouts[key] = run, state_layout(est, run, specs, notes)
         return layouts[key]
 
     def raw(chunks, y, u, t):
@@ -206,7 +198,11 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
         out = jax.tree_util.tree_map(
             lambda e: EW.array_of(e, n_seeds), out,
             is_leaf=lambda a: isinstance(a, np.ndarray) and a.dtype == object)
-        return layout.pack(_flat_entries(state), n_seeds), out
+        flat = _flat_entries(state)
+        if not all(_same(flat[k], flat[r]) for k, r in enumerate(layout.rep)):
+            raise AssertionError("seeds_last_of: a state entry stored once differs from its "
+                                 "representative (a bug of state_layout)")
+        return layout.pack(flat, n_seeds), out
 
     def vmapped_step(state, y, u, t):
         uu = jnp.zeros(est.n_inputs, y.dtype) if u is None else u
@@ -237,13 +233,10 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
         return jax.tree_util.tree_unflatten(layout.treedef, [
             EW.array_of(e, n_seeds, d) for e, d in zip(leaves, layout.dtypes, strict=True)])
 
-    if notes is None:
-        x0 = jnp.zeros(est.n_states)
-        s0 = jax.eval_shape(est.init, x0)
-        why = EW.uncovered(per_seed, s0, jax.ShapeDtypeStruct((est.n_outputs,), jnp.float64),
-                           jax.ShapeDtypeStruct((est.n_inputs,), jnp.float64),
-                           jax.ShapeDtypeStruct((), jnp.float64))
-        notes = () if why is None else (f"step: {why}",)
+    if notes is None:  # traced once here, with the float64 layout
+        found: set = set()
+        layout_for(jnp.float64, found)
+        notes = (f"step: {', '.join(sorted(found))} under vmap over the seeds",) if found else ()
     return SeedsLastEstimator(init, step, est.n_states, est.n_outputs, est.n_inputs, est.name,
                               notes, state_of)
 
