@@ -51,7 +51,7 @@ def add_arguments(p):
                    help="nlpv: run a design that fails the certificate check on this run's "
                         "truth or was solved for other noise maps (a warning, recorded in the "
                         "JSON)")
-    from jaxobs.estimators.ekf import SOLVERS
+    from jaxobs.estimators.integrate import SOLVERS
 
     p.add_argument("--solver", default=None, choices=tuple(SOLVERS),
                    help="diffrax solver of nlpv / ekf-cd between samples (default tsit5)")
