@@ -9,6 +9,17 @@
 state carried to t_{k+1}. ``run`` scans it over a measurement sequence (N+1 samples) and returns
 x_hat (N+1, n); ``run_batched`` does the same for a batch of seeds, (S, N+1, n), by ``vmap``.
 Estimators with a faster batch layout provide their own batched runner, checked against this one.
+
+**Time axis.** ``t`` must be strictly increasing; an estimator built with a sample time
+(``Estimator.dt``: the Kalman-type filters and the NLPV observer) also refuses ``t`` whose steps
+differ from it (relative 1e-6): its transition is built for that step, so a non-uniform ``t``
+would be silently misread. (The check runs on concrete ``t``; under ``jax.jit`` it is skipped.)
+
+**Per-sample extras** (the Kalman-type filters, ``Estimator.accepts``): a NaN in y skips that
+output's update at that sample (``mask`` in the ``Observation``: the update equals one with the
+missing rows of y, h and R removed), and ``R`` (N+1, p, p), ``Q`` (N+1, n, n) give a
+covariance per sample (R_k updates with y_k; Q_k the step from t_k to t_{k+1}). Without them the
+step is traced exactly as before (the extra fields are None).
 """
 
 from __future__ import annotations
@@ -26,11 +37,16 @@ from jaxobs._validation import JaxobsError
 
 
 class Observation(NamedTuple):
-    """One sample: time t (), measurement y (p,), input u (s,)."""
+    """One sample: time t (), measurement y (p,), input u (s,); optional per-sample extras
+    (None when absent): mask (p,) bool (False: y's entry is missing, skip it), R (p, p) the
+    measurement covariance of y_k, Q (n, n) the process covariance of the step to t_{k+1}."""
 
     t: Array
     y: Array
     u: Array
+    mask: Array | None = None
+    R: Array | None = None
+    Q: Array | None = None
 
 
 class StepOutput(NamedTuple):
@@ -55,6 +71,8 @@ class Estimator(eqx.Module):
         step: (state, Observation) -> (state, StepOutput).
         n_states, n_outputs, n_inputs: sizes used to check the inputs of a run.
         name: a label ("ekf", "nlpv", ...).
+        dt: the sample time the step is built for (None: not checked against ``t``).
+        accepts: the per-sample extras its step reads (of "mask", "R", "Q"; module docstring).
     """
 
     init: Callable = eqx.field(static=True)
@@ -63,6 +81,12 @@ class Estimator(eqx.Module):
     n_outputs: int = eqx.field(static=True)
     n_inputs: int = eqx.field(static=True)
     name: str = eqx.field(static=True, default="estimator")
+    dt: float | None = eqx.field(static=True, default=None)
+    accepts: tuple[str, ...] = eqx.field(static=True, default=())
+
+
+#: the per-sample extras a step may read (``Observation`` fields)
+EXTRAS = ("mask", "R", "Q")
 
 
 def check_measurements(estimator: Estimator, y, u, t, *, batched: bool):
@@ -78,6 +102,7 @@ def check_measurements(estimator: Estimator, y, u, t, *, batched: bool):
     t = jnp.asarray(t, dtype=jnp.float64)
     if t.shape != (n1,):
         raise JaxobsError(f"t: expected shape ({n1},) to match y, got {tuple(t.shape)}")
+    check_times(estimator, t)
     if u is None:
         u = jnp.zeros((n1, estimator.n_inputs))
     u = jnp.asarray(u, dtype=jnp.float64)
@@ -86,6 +111,70 @@ def check_measurements(estimator: Estimator, y, u, t, *, batched: bool):
             f"u: expected shape ({n1}, {estimator.n_inputs}), got {tuple(u.shape)}"
         )
     return y, u, t
+
+
+def check_times(estimator: Estimator, t) -> None:
+    """``t`` (N+1,) strictly increasing and, when ``estimator.dt`` is set, in steps of dt
+    (relative 1e-6); skipped for a traced ``t`` (module docstring)."""
+    if isinstance(t, jax.core.Tracer):
+        return
+    t = np.asarray(t)
+    if not np.all(np.isfinite(t)):
+        raise JaxobsError(f"t: expected finite sample times, got {t[~np.isfinite(t)][0]!r}")
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        k = int(np.argmax(steps <= 0))
+        raise JaxobsError(f"t: expected strictly increasing sample times, got t[{k + 1}] = "
+                          f"{t[k + 1]!r} after t[{k}] = {t[k]!r}")
+    dt = getattr(estimator, "dt", None)
+    if dt is not None and steps.size:
+        bad = np.abs(steps - dt) > 1e-6 * dt
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise JaxobsError(
+                f"t: expected samples every dt = {dt!r} (the sample time {estimator.name} is "
+                f"built for; non-uniform t is not supported), got a step of {steps[k]!r} from "
+                f"t[{k}] = {t[k]!r}")
+
+
+def extras_for(estimator: Estimator, y, n1: int, *, R=None, Q=None):
+    """The per-sample extras of a run and y with its NaNs zeroed: (y, mask or None, R or None,
+    Q or None). A NaN in a concrete y gives the mask (refused by an estimator that cannot skip
+    samples); R (N+1, p, p) and Q (N+1, n, n) are checked symmetric (R positive definite)."""
+    accepts = getattr(estimator, "accepts", ())
+    mask = None
+    if not isinstance(y, jax.core.Tracer):
+        missing = np.isnan(np.asarray(y))
+        if missing.any():
+            if "mask" not in accepts:
+                idx = tuple(int(i) for i in np.argwhere(missing)[0])
+                raise JaxobsError(f"y: NaN at index {idx}; {estimator.name} cannot skip missing "
+                                  "samples (the Kalman-type filters can)")
+            mask = jnp.asarray(~missing)
+            y = jnp.where(mask, y, 0.0)
+    out = [y, mask]
+    for name, value, size in (("R", R, estimator.n_outputs), ("Q", Q, estimator.n_states)):
+        if value is None:
+            out.append(None)
+            continue
+        if name not in accepts:
+            raise JaxobsError(f"{name}: {estimator.name} takes no per-sample {name}")
+        m = np.asarray(value, dtype=float)
+        if m.shape != (n1, size, size):
+            raise JaxobsError(f"{name}: expected shape ({n1}, {size}, {size}) (one per sample), "
+                              f"got {m.shape}")
+        if not np.allclose(m, np.swapaxes(m, 1, 2), rtol=1e-10, atol=1e-14):
+            raise JaxobsError(f"{name}: expected symmetric matrices, got an asymmetric one")
+        low = np.linalg.eigvalsh(m).min(axis=1)
+        scale = np.maximum(1.0, np.abs(m).max(axis=(1, 2)))
+        bad = low <= 0 if name == "R" else low < -1e-12 * scale
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            kind = "positive definite" if name == "R" else "positive semidefinite"
+            raise JaxobsError(f"{name}: expected {kind} matrices, got {name}[{k}] with "
+                              f"eigenvalue {low[k]!r}")
+        out.append(jnp.asarray(m))
+    return tuple(out)
 
 
 def check_x0(estimator: Estimator, x0_hat):
@@ -98,12 +187,12 @@ def check_x0(estimator: Estimator, x0_hat):
 
 
 @eqx.filter_jit
-def _run(estimator: Estimator, x0_hat, y, u, t):
+def _run(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None):
     def body(state, obs):
         state, out = estimator.step(state, obs)
         return state, out
 
-    _, out = jax.lax.scan(body, estimator.init(x0_hat), Observation(t, y, u))
+    _, out = jax.lax.scan(body, estimator.init(x0_hat), Observation(t, y, u, mask, R, Q))
     return EstimateResult(out.x_hat, out.diagnostics)
 
 
@@ -113,16 +202,23 @@ def run(
     t: Float[Array, " N1"],
     u: Float[Array, "N1 s"] | None = None,
     x0_hat: Float[Array, " n"] | None = None,
+    *,
+    R=None,
+    Q=None,
 ) -> EstimateResult:
-    """Run ``estimator`` over one measurement sequence: x_hat (N+1, n)."""
+    """Run ``estimator`` over one measurement sequence: x_hat (N+1, n). NaNs in y are skipped,
+    ``R`` (N+1, p, p) / ``Q`` (N+1, n, n) are per-sample covariances (module docstring)."""
     y, u, t = check_measurements(estimator, y, u, t, batched=False)
     x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
-    return _run(estimator, x0, y, u, t)
+    y, mask, R, Q = extras_for(estimator, y, t.shape[0], R=R, Q=Q)
+    return _run(estimator, x0, y, u, t, mask, R, Q)
 
 
 @eqx.filter_jit
-def _run_batched(estimator: Estimator, x0_hat, y, u, t):
-    return jax.vmap(lambda yy: _run(estimator, x0_hat, yy, u, t))(y)
+def _run_batched(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None):
+    if mask is None:
+        return jax.vmap(lambda yy: _run(estimator, x0_hat, yy, u, t, None, R, Q))(y)
+    return jax.vmap(lambda yy, mm: _run(estimator, x0_hat, yy, u, t, mm, R, Q))(y, mask)
 
 
 def run_batched(
@@ -131,8 +227,13 @@ def run_batched(
     t: Float[Array, " N1"],
     u: Float[Array, "N1 s"] | None = None,
     x0_hat: Float[Array, " n"] | None = None,
+    *,
+    R=None,
+    Q=None,
 ) -> EstimateResult:
-    """Run over a batch of seeds with ``vmap``: x_hat (S, N+1, n); one input sequence for all."""
+    """Run over a batch of seeds with ``vmap``: x_hat (S, N+1, n); one input sequence (and one
+    ``R``, ``Q`` sequence, as ``run``) for all."""
     y, u, t = check_measurements(estimator, y, u, t, batched=True)
     x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
-    return _run_batched(estimator, x0, y, u, t)
+    y, mask, R, Q = extras_for(estimator, y, t.shape[0], R=R, Q=Q)
+    return _run_batched(estimator, x0, y, u, t, mask, R, Q)

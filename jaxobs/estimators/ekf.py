@@ -133,11 +133,14 @@ def noise_statistics(scenario) -> tuple[np.ndarray, np.ndarray]:
     """(Q intensity (n, n), R per sample (p, p)) consistent with how ``scenario`` draws noise.
 
     See the module docstring; a noise-free scenario has no statistics to match (give Q, R).
+    For a discrete-time model Q is the per-step covariance E Sigma E^T (``EKFConfig``).
     """
     sys = scenario.system
     E, D = np.asarray(sys.E), np.asarray(sys.D)
     sigma = np.asarray(scenario.noise_cov)
-    if scenario.noise == "paper":
+    if scenario.noise == "paper" and is_discrete(sys):  # x_{k+1} = F + E w_k: Q per step
+        Q = E @ sigma @ E.T
+    elif scenario.noise == "paper":
         Q = scenario.dt * E @ sigma @ E.T
     elif scenario.noise == "sde":
         Q = E @ sigma @ E.T
@@ -147,11 +150,14 @@ def noise_statistics(scenario) -> tuple[np.ndarray, np.ndarray]:
     return Q, D @ sigma @ D.T
 
 
-def config_for(scenario, *, P0=None, solver: str = "tsit5", substeps: int = 1,
-               use_input: bool | None = None, scheme: str = "euler") -> EKFConfig:
-    """``ekf_config`` with Q, R from ``noise_statistics(scenario)``, dt from the scenario and
-    ``use_input`` = whether the scenario's input is nonzero somewhere on the grid."""
+def config_for(scenario, *, P0=None, solver: str = "tsit5", substeps: int | None = None,
+               use_input: bool | None = None, scheme: str | None = None) -> EKFConfig:
+    """``ekf_config`` with Q, R from ``noise_statistics(scenario)``, dt from the scenario,
+    ``use_input`` = whether the scenario's input is nonzero somewhere on the grid, and the
+    scenario's ``scheme`` and ``substeps`` (those of its truth) unless given."""
     Q, R = noise_statistics(scenario)
+    scheme = getattr(scenario, "scheme", "euler") if scheme is None else scheme
+    substeps = getattr(scenario, "substeps", 1) if substeps is None else substeps
     if use_input is None:
         use_input = bool(np.any(np.asarray(scenario.inputs()) != 0))
     return ekf_config(scenario.system, scenario.dt, Q, R, P0, solver=solver, substeps=substeps,
@@ -175,9 +181,10 @@ def transition_of(system, config: EKFConfig) -> Callable:
     return transition(f, config.dt, tableau_for(config.scheme, "scheme"), config.substeps)
 
 
-def process_covariance(system, config: EKFConfig):
-    """The per-step process covariance the prediction adds: Q dt (continuous), Q (discrete)."""
-    Q = jnp.asarray(config.Q)
+def process_covariance(system, config: EKFConfig, Q=None):
+    """The per-step process covariance the prediction adds: Q dt (continuous), Q (discrete);
+    ``Q`` (n, n) a sample's own in place of ``config.Q``."""
+    Q = jnp.asarray(config.Q if Q is None else Q)
     return Q if is_discrete(system) else Q * config.dt
 
 
@@ -201,33 +208,37 @@ def ekf(system, config: EKFConfig) -> Estimator:
 
 
 def discrete_predict(system, config: EKFConfig) -> Callable:
-    """predict(x, P, u): x+ = F(x, u) (``transition_of``), P+ = A P A^T + Q_d with
-    A = jacfwd(F) and Q_d = ``process_covariance``."""
+    """predict(x, P, u, Q_k=None): x+ = F(x, u) (``transition_of``), P+ = A P A^T + Q_d with
+    A = jacfwd(F) and Q_d = ``process_covariance`` (of Q_k when given)."""
     F = transition_of(system, config)
     Qd = process_covariance(system, config)
 
-    def predict(x, P, u):
+    def predict(x, P, u, Q_k=None):
         A = stage(jax.jacfwd(F)(x, u))
-        return F(x, u), symmetric(A @ P @ A.T + Qd)
+        Q = Qd if Q_k is None else process_covariance(system, config, Q_k)
+        return F(x, u), symmetric(A @ P @ A.T + Q)
 
     return predict
 
 
 def kalman_filter(system, config: EKFConfig, update: Callable, predict: Callable, name: str,
                   diagnostics: Callable = innovation_diagnostics) -> Estimator:
-    """The step every Kalman-type filter here shares: ``update(x, P, y_k, u_k)`` -> (x, P, r,
-    NIS, *extra), report x(t_k), ``predict(x, P, u_k)`` -> (x, P) at t_{k+1}; ``diagnostics(r,
-    NIS, *extra)`` the per-step dict. State ``EKFState`` from (x0_hat, config.P0)."""
+    """The step every Kalman-type filter here shares: ``update(x, P, y_k, u_k, R_k, mask_k)`` ->
+    (x, P, r, NIS, *extra), report x(t_k), ``predict(x, P, u_k, Q_k)`` -> (x, P) at t_{k+1};
+    ``diagnostics(r, NIS, *extra)`` the per-step dict. State ``EKFState`` from (x0_hat,
+    config.P0). The per-sample R_k, Q_k and mask_k (``base.Observation``) are None unless the
+    run gives them (then the configured R, Q and every output)."""
 
     def init(x0):
         return EKFState(x0, jnp.asarray(config.P0))
 
     def step(state, obs):
-        x, P, r, nis, *extra = stage(update(state.x, state.P, obs.y, obs.u))
-        return (EKFState(*predict(x, P, obs.u)),
+        x, P, r, nis, *extra = stage(update(state.x, state.P, obs.y, obs.u, obs.R, obs.mask))
+        return (EKFState(*predict(x, P, obs.u, obs.Q)),
                 StepOutput(x, diagnostics(r, nis, *extra)))
 
-    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, name)
+    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, name,
+                     dt=config.dt, accepts=("mask", "R", "Q"))
 
 
 def ekf_cd(system, config: EKFConfig) -> Estimator:
@@ -241,12 +252,14 @@ def ekf_cd(system, config: EKFConfig) -> Estimator:
     f = dynamics_of(system, config.use_input)
     tab = tableau_for(config.solver)
 
-    def predict(x, P, u):
+    def predict(x, P, u, Q_k=None):
+        Qc = Q if Q_k is None else Q_k
+
         def moments(state):
             z, Pz = state
             F, fx = jax.jacfwd(lambda v: (f(v, u),) * 2, has_aux=True)(z)
             FP = stage(F) @ Pz
-            return fx, symmetric(FP + FP.T + Q)
+            return fx, symmetric(FP + FP.T + Qc)
 
         return propagate(moments, (x, P), config.dt, tab, config.substeps)
 

@@ -65,3 +65,14 @@ def joseph_update(x, P, y, C, R):
     K, r, Sinv = stage((PCt @ Sinv, r, Sinv))
     L = jnp.eye(x.shape[0], dtype=x.dtype) - K @ C
     return x + K @ r, symmetric(L @ P @ L.T + K @ R @ K.T), r, r @ Sinv @ r
+
+
+def masked_rows(mask, y, C, R):
+    """(y, C, R) with the rows of the missing outputs (``mask`` (p,) False) taken out of the
+    update: y and C rows zeroed, R's rows and columns replaced by the identity's. The Kalman
+    update with them equals the update with those rows removed (the innovation covariance is
+    block diagonal, the gain's columns for them zero). ``mask`` None: unchanged."""
+    if mask is None:
+        return y, C, R
+    m = mask.astype(y.dtype)
+    return m * y, m[:, None] * C, m[:, None] * R * m[None, :] + jnp.diag(1.0 - m)

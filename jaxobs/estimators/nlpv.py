@@ -195,7 +195,8 @@ def nlpv_observer(embedding, design: Design, config: NLPVConfig, *,
         xn = propagate(lambda z: vf(z, src, obs.u), xp, dt, tab, config.substeps)
         return xn, StepOutput(xp, {"innovation": r, "theta": theta})
 
-    return Estimator(init, step, sys.n_states, sys.n_outputs, sys.n_inputs, "nlpv")
+    return Estimator(init, step, sys.n_states, sys.n_outputs, sys.n_inputs, "nlpv",
+                     dt=config.dt)
 
 
 def nlpv_observer_seeds_last(embedding, design: Design, config: NLPVConfig, *,

@@ -34,7 +34,13 @@ from jaxobs._validation import JaxobsError
 from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator
 from jaxobs.estimators.ekf import EKFConfig, kalman_filter, process_covariance, transition_of
-from jaxobs.estimators.linalg import joseph_update, spd_inverse, stage, symmetric
+from jaxobs.estimators.linalg import (
+    joseph_update,
+    masked_rows,
+    spd_inverse,
+    stage,
+    symmetric,
+)
 from jaxobs.estimators.updates import output_function
 
 
@@ -101,12 +107,16 @@ def unscented_transform(fun: Callable, x, P, w: SigmaWeights):
     return mean, symmetric(cov), w.wc[1] * (D.T @ dY[1:])  # the centre point's offset is 0
 
 
-def ukf_update(x, P, y, h: Callable, R, w: SigmaWeights):
+def ukf_update(x, P, y, h: Callable, R, w: SigmaWeights, mask=None):
     """Measurement update through h(x) (one argument): filtered x (n,), P (n, n), innovation
-    (p,), NIS ()."""
+    (p,), NIS (). ``mask`` (p,) bool leaves the missing outputs out (``linalg.masked_rows``)."""
     y_hat, S, Pxy = unscented_transform(h, x, P, w)
-    Sinv = spd_inverse(S + R)
-    r = y - y_hat
+    r, SR = y - y_hat, S + R
+    if mask is not None:
+        m = mask.astype(r.dtype)
+        r, Pxy = m * r, Pxy * m[None, :]
+        SR = m[:, None] * SR * m[None, :] + jnp.diag(1.0 - m)
+    Sinv = spd_inverse(SR)
     K, r, Sinv = stage((Pxy @ Sinv, r, Sinv))
     return x + K @ r, symmetric(P - K @ Pxy.T), r, r @ Sinv @ r
 
@@ -129,13 +139,15 @@ def ukf(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
     F = transition_of(system, config)
     R, Qd = jnp.asarray(config.R), process_covariance(system, config)
 
-    def update(x, P, y, u):
+    def update(x, P, y, u, R_k=None, mask=None):
+        Rk = R if R_k is None else R_k
         if C is not None:
-            return joseph_update(x, P, y, C, R)
-        return ukf_update(x, P, y, lambda z: h(z, u), R, w)
+            return joseph_update(x, P, *masked_rows(mask, y, C, Rk))
+        return ukf_update(x, P, y, lambda z: h(z, u), Rk, w, mask)
 
-    def predict(x, P, u):
-        return ukf_predict(x, P, u, F, Qd, w)
+    def predict(x, P, u, Q_k=None):
+        return ukf_predict(x, P, u, F, Qd if Q_k is None else
+                           process_covariance(system, config, Q_k), w)
 
     return kalman_filter(system, config, update, predict, "ukf")
 

@@ -9,6 +9,10 @@
   H_i = dh/dx(x_i) (``jax.jacfwd``) and each iterate the Joseph update of the prediction with the
   linearized measurement y - h(x_i) + H_i x_i. One iteration is the EKF's update; more are the
   iterated EKF's. The innovation and NIS reported are those at the prediction (iteration 0).
+
+``update(x, P, y, u, R_k=None, mask=None)``: ``R_k`` (p, p) replaces the configured R for this
+sample; ``mask`` (p,) bool leaves out the missing outputs (``linalg.masked_rows``: the update
+with those rows removed; the innovation reported is 0 there, the NIS over the present ones).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import jax.numpy as jnp
 
 from jaxobs._validation import JaxobsError
 from jaxobs.estimators.integrate import check_positive_int
-from jaxobs.estimators.linalg import joseph_update, stage
+from jaxobs.estimators.linalg import joseph_update, masked_rows, stage
 
 
 def check_measurement(model, measurement: Callable | None) -> Callable | None:
@@ -50,15 +54,16 @@ def output_function(model, measurement: Callable | None = None,
         None if C is None else jnp.asarray(C))
 
 
-def extended_update(x, P, y, u, h: Callable, R, iterations: int = 1):
+def extended_update(x, P, y, u, h: Callable, R, iterations: int = 1, mask=None):
     """Iterated extended update of N(x (n,), P (n, n)) with y (p,) = h(x, u) + v, v ~ N(0, R):
-    (x+, P+, innovation (p,), NIS (), max |x_N - x_{N-1}| ())."""
+    (x+, P+, innovation (p,), NIS (), max |x_N - x_{N-1}| ()); ``mask`` as the module's."""
     x_i = x
     for i in range(iterations):
         hx, H = h(x_i, u), stage(jax.jacfwd(lambda z: h(z, u))(x_i))
-        x_next, P_i, r_i, nis_i = joseph_update(x, P, y - hx + H @ x_i, H, R)
+        z, Hm, Rm = masked_rows(mask, y - hx + H @ x_i, H, R)
+        x_next, P_i, r_i, nis_i = joseph_update(x, P, z, Hm, Rm)
         if i == 0:
-            r, nis = y - hx, nis_i
+            r, nis = masked_rows(mask, y - hx, H, R)[0], nis_i
         step = jnp.max(jnp.abs(x_next - x_i))
         x_i = x_next
     return x_i, P_i, r, nis, step
@@ -66,20 +71,21 @@ def extended_update(x, P, y, u, h: Callable, R, iterations: int = 1):
 
 def measurement_update(model, R, iterations: int = 1, *,
                        measurement: Callable | None = None, use_input: bool = True) -> Callable:
-    """update(x, P, y, u) -> (x+, P+, innovation, NIS, last Gauss-Newton step size) for
-    ``model``'s output (module docstring); R (p, p) the measurement covariance."""
+    """update(x, P, y, u, R_k=None, mask=None) -> (x+, P+, innovation, NIS, last Gauss-Newton
+    step size) for ``model``'s output (module docstring); R (p, p) the measurement covariance."""
     iterations = check_positive_int("iterations", iterations)
     h, C = output_function(model, measurement, use_input)
     R = jnp.asarray(R)
 
     if C is not None:
-        def linear(x, P, y, u):
-            x_new, P_new, r, nis = joseph_update(x, P, y, C, R)
+        def linear(x, P, y, u, R_k=None, mask=None):
+            x_new, P_new, r, nis = joseph_update(
+                x, P, *masked_rows(mask, y, C, R if R_k is None else R_k))
             return x_new, P_new, r, nis, jnp.zeros((), dtype=x.dtype)
 
         return linear
 
-    def extended(x, P, y, u):
-        return extended_update(x, P, y, u, h, R, iterations)
+    def extended(x, P, y, u, R_k=None, mask=None):
+        return extended_update(x, P, y, u, h, R if R_k is None else R_k, iterations, mask)
 
     return extended

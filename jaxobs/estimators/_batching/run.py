@@ -29,6 +29,7 @@ from jaxobs.estimators.base import (
     Observation,
     check_measurements,
     check_x0,
+    extras_for,
 )
 
 
@@ -62,7 +63,9 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
     cover under ``vmap`` over the seeds equation by equation) and runs it through the fusion
     plan of ``fusion.staged`` (on the CPU backend; elsewhere ``vmap`` of the step). A missing
     input (u None) is a zero input, folded away. ``notes``: given, or the primitives that fall
-    back to ``vmap`` (``_entrywise.uncovered`` of the step, traced once here).
+    back to ``vmap`` (``_entrywise.uncovered`` of the step, traced once here). A step given
+    per-sample extras (``Observation.mask`` (p, S), ``R``, ``Q`` shared by the seeds) runs under
+    ``vmap`` over the seeds: the same numbers, not the entry-by-entry speed.
     """
     def per_seed(state, y, u, t):
         return est.step(state, Observation(t, y, u))
@@ -90,7 +93,18 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
         return jax.tree_util.tree_map(
             lambda a: jnp.broadcast_to(a[..., None], (*a.shape, n_seeds)), est.init(x0))
 
+    def extras_step(state, obs):
+        uu = jnp.zeros(est.n_inputs, obs.y.dtype) if obs.u is None else obs.u
+
+        def one(s_, y_, m_):
+            return est.step(s_, Observation(obs.t, y_, uu, m_, obs.R, obs.Q))
+
+        axes = (-1, -1, None if obs.mask is None else -1)
+        return jax.vmap(one, in_axes=axes, out_axes=-1)(state, obs.y, obs.mask)
+
     def step(state, obs):
+        if obs.mask is not None or obs.R is not None or obs.Q is not None:
+            return extras_step(state, obs)
         if jax.default_backend() != "cpu":
             return vmapped_step(state, obs.y, obs.u, obs.t)
         return staged_step(raw, cache, state, obs.y, obs.u, obs.t)
@@ -103,7 +117,7 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
                            jax.ShapeDtypeStruct((), jnp.float64))
         notes = () if why is None else (f"step: {why}",)
     return SeedsLastEstimator(init, step, est.n_states, est.n_outputs, est.n_inputs, est.name,
-                              notes)
+                              dt=est.dt, accepts=est.accepts, notes=notes)
 
 
 # steps per block of the seeds-first <-> seeds-last transposes; measured on the arm's EKF at
@@ -140,9 +154,10 @@ def _write_block(buf, block, start, shift):
 
 
 def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
-          chunk: int = TIME_CHUNK):
+          chunk: int = TIME_CHUNK, extras=(None, None, None)):
     """y (S, N+1, p) -> x_hat (S, N+1, n), diagnostics (S, N+1, ...): one scan over blocks of
-    ``chunk`` time steps, each an inner scan of the step.
+    ``chunk`` time steps, each an inner scan of the step. ``extras``: (mask (S, N+1, p), R
+    (N+1, p, p), Q (N+1, n, n)), each None or carried block by block as y and u are.
 
     The step works on seeds-last arrays; the seeds-first input and output are transposed block
     by block (a block of a few steps stays in cache) instead of as whole arrays, which on
@@ -158,7 +173,10 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
         state, out = est.step(state, ob)
         return state, (out.x_hat, out.diagnostics if keep_diagnostics else None)
 
-    probe_obs = Observation(t[0], jnp.moveaxis(y[:, 0], 0, -1), None if u is None else u[0])
+    mask, R, Q = extras
+    probe_obs = Observation(t[0], jnp.moveaxis(y[:, 0], 0, -1), None if u is None else u[0],
+                            None if mask is None else jnp.moveaxis(mask[:, 0], 0, -1),
+                            None if R is None else R[0], None if Q is None else Q[0])
     out_shapes = jax.eval_shape(lambda s, o: block_step(s, o)[1], state0, probe_obs)
     bufs = jax.tree_util.tree_map(
         lambda a: jnp.zeros((n_seeds, n_time, *a.shape[:-1]), a.dtype), out_shapes)
@@ -171,6 +189,10 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
             _time_block(t, start, shift, size, 0),
             jnp.moveaxis(_time_block(y, start, shift, size, 1), 0, -1),  # (T, p, S)
             None if u is None else _time_block(u, start, shift, size, 0),
+            None if mask is None else jnp.moveaxis(_time_block(mask, start, shift, size, 1),
+                                                   0, -1),
+            None if R is None else _time_block(R, start, shift, size, 0),
+            None if Q is None else _time_block(Q, start, shift, size, 0),
         )
         state, outs = jax.lax.scan(block_step, state, obs)
         bufs = jax.tree_util.tree_map(
@@ -182,8 +204,9 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
 
 
 @eqx.filter_jit
-def _run(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool):
-    xs, diag = _scan(est, x0_hat, y, u, t, keep_diagnostics)
+def _run(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
+         extras=(None, None, None)):
+    xs, diag = _scan(est, x0_hat, y, u, t, keep_diagnostics, extras=extras)
     return EstimateResult(xs, diag)
 
 
@@ -195,15 +218,22 @@ def run_seeds_last(
     x0_hat=None,
     *,
     diagnostics: bool = False,
+    R=None,
+    Q=None,
 ) -> EstimateResult:
     """Run over a batch of seeds in the seeds-last layout: y (S, N+1, p) -> x_hat (S, N+1, n).
 
     ``u`` (N+1, s) is shared by every seed; None means no input (the model's input term is
     dropped, which is exact when the input is zero). ``diagnostics`` keeps the per-step
     diagnostics, (S, N+1, ...), otherwise they are not computed. Each seed's numbers do not
-    depend on the other seeds of the batch (run a large study in chunks of seeds).
+    depend on the other seeds of the batch (run a large study in chunks of seeds). NaNs in y
+    and per-sample ``R`` (N+1, p, p), ``Q`` (N+1, n, n) as ``base.run`` (the step then runs
+    under ``vmap`` over the seeds).
     """
     no_input = u is None
     y, u, t = check_measurements(est, y, u, t, batched=True)
     x0 = check_x0(est, np.zeros(est.n_states) if x0_hat is None else x0_hat)
-    return _run(est, x0, y, None if no_input else u, t, diagnostics)
+    y, mask, R, Q = extras_for(est, y, t.shape[0], R=R, Q=Q)
+    if mask is None and R is None and Q is None:
+        return _run(est, x0, y, None if no_input else u, t, diagnostics)
+    return _run(est, x0, y, None if no_input else u, t, diagnostics, (mask, R, Q))
