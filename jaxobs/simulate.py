@@ -10,6 +10,15 @@ Noise conventions (``Scenario.noise``), with w_k ~ N(0, noise_cov) of dimension 
   Euler-Maruyama on the grid); y_k = C x_k + D v_k with v_k ~ N(0, noise_cov) drawn independently.
 - ``none``: a diffrax ODE solve (Dopri8, rtol 1e-12, atol 1e-13) sampled on the grid; y = C x.
 
+**General models** (``systems.model.StateSpaceModel``; the same conventions through f(x, u) and
+h(x, u)): a continuous-time model steps x_{k+1} = Phi(x_k, u_k) + dt E w_k in the paper
+convention, Phi the transition of ``Scenario.scheme`` with ``Scenario.substeps`` steps (Euler,
+one step by default: exactly x_k + dt (f + E w_k)), and y_k = h(x_k, u_k) + D w_k; the ``sde``
+and ``none`` conventions integrate f as above. A discrete-time model steps x_{k+1} = F(x_k, u_k)
++ E w_k ("paper": w_k also in y_k = h + D w_k; "none": noise-free; "sde" is refused). Such a
+scenario runs the per-seed path (``_simulate_one`` under ``vmap``) with the same Philox draws as
+the arm's seeds-last path (``random.normal_block``).
+
 Random numbers (``Scenario.generator``): ``"philox"`` (the default) draws the paper convention's
 w_k from ``jaxobs.random`` (Philox4x32-10 keyed by (seed, step, draw), Box-Muller without libm
 calls), computed seeds-last in the same scan as the Euler recursion (``_paper_seeds_last``);
@@ -32,7 +41,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_shape, steps_for
+from jaxobs.estimators.integrate import SCHEMES, check_positive_int, tableau_for, transition
 from jaxobs.systems.base import ControlAffineSystem
+from jaxobs.systems.model import StateSpaceModel, dynamics_of, is_discrete
 
 NOISE_CONVENTIONS = ("paper", "sde", "none")
 
@@ -58,9 +69,11 @@ class Scenario(eqx.Module):
         noise_cov: (q, q) covariance of w (q = system.E.shape[1]); noise_sqrt its square root.
         input: u(t), scalar t -> (s,); default zero.
         generator: "philox" (default) or "threefry" (module docstring).
+        scheme, substeps: how a continuous-time model is stepped between samples in the paper
+            convention (``integrate.SCHEMES``; default one Euler step, module docstring).
     """
 
-    system: ControlAffineSystem
+    system: ControlAffineSystem | StateSpaceModel
     x0: Float[Array, " n"]
     dt: float = eqx.field(static=True)
     t_final: float = eqx.field(static=True)
@@ -69,10 +82,12 @@ class Scenario(eqx.Module):
     noise_sqrt: Float[Array, "q q"]
     input: Callable = eqx.field(static=True)
     generator: str = eqx.field(static=True)
+    scheme: str = eqx.field(static=True)
+    substeps: int = eqx.field(static=True)
 
     def __init__(
         self,
-        system: ControlAffineSystem,
+        system: ControlAffineSystem | StateSpaceModel,
         x0,
         dt: float,
         t_final: float,
@@ -80,15 +95,26 @@ class Scenario(eqx.Module):
         noise_cov=None,
         input: Callable | None = None,
         generator: str = "philox",
+        *,
+        scheme: str = "euler",
+        substeps: int = 1,
     ):
         from jaxobs.random import GENERATORS
 
+        if not isinstance(system, (ControlAffineSystem, StateSpaceModel)):
+            raise JaxobsError(f"system: expected a ControlAffineSystem or a StateSpaceModel, "
+                              f"got {type(system).__name__}")
         n, q = system.n_states, system.n_noises
         x0 = jnp.asarray(x0, dtype=jnp.float64)
         check_shape("x0", x0, (n,))
         steps_for(dt, t_final)
         check_choice("noise", noise, NOISE_CONVENTIONS)
         check_choice("generator", generator, GENERATORS)
+        check_choice("scheme", scheme, SCHEMES)
+        substeps = check_positive_int("substeps", substeps)
+        if noise == "sde" and is_discrete(system):
+            raise JaxobsError("noise: 'sde' needs a continuous-time model, got a discrete-time "
+                              "one (use 'paper': x_{k+1} = F(x_k, u_k) + E w_k, or 'none')")
         if noise_cov is None:
             noise_cov = np.zeros((q, q)) if noise == "none" else np.eye(q)
         noise_cov = np.atleast_2d(np.asarray(noise_cov, dtype=float))
@@ -105,6 +131,8 @@ class Scenario(eqx.Module):
         self.noise_sqrt = _noise_sqrt(noise_cov)
         self.input = input if input is not None else zero_input(system.n_inputs)
         self.generator = generator
+        self.scheme = scheme
+        self.substeps = substeps
 
     @property
     def n_steps(self) -> int:
@@ -178,29 +206,56 @@ def _noise_sqrt(cov) -> Array:
     return jnp.asarray(v * np.sqrt(np.clip(w, 0, None)))
 
 
-def _simulate_one(scenario: Scenario, key, t, u):
+def outputs_of(system, x, u):
+    """y = h(x_k, u_k) over a trajectory x (N+1, n), u (N+1, s): x C^T for a linear output."""
+    C = getattr(system, "C", None)
+    if C is not None:
+        return x @ C.T
+    return jax.vmap(system.output)(x, u)
+
+
+def _simulate_one(scenario: Scenario, key, t, u, z=None):
+    """One seed: x (N+1, n), y (N+1, p). ``z`` (N+1, q): the paper convention's standard normal
+    draws (Philox, ``random.normal_block``); None draws them from ``key`` (threefry)."""
     sys = scenario.system
     n_steps = scenario.n_steps
     dt = scenario.dt
     q = sys.n_noises
     chol = scenario.noise_sqrt
+    f = dynamics_of(sys)
+    discrete = is_discrete(sys)
     k_meas, k_proc = jax.random.split(key)
     if scenario.noise == "paper":
-        z = jax.random.normal(key, (n_steps + 1, q))
+        if z is None:
+            z = jax.random.normal(key, (n_steps + 1, q))
         proc = z @ (sys.E @ chol).T  # (N+1, n): E w_k
         meas = z @ (sys.D @ chol).T  # (N+1, p): D w_k, the same draw
+        if discrete:
+            def advance(x, uk, ek):
+                return f(x, uk) + ek
+        elif scenario.scheme == "euler" and scenario.substeps == 1:
+            def advance(x, uk, ek):
+                return x + dt * (f(x, uk) + ek)
+        else:
+            phi = transition(f, dt, tableau_for(scenario.scheme, "scheme"), scenario.substeps)
+
+            def advance(x, uk, ek):
+                return phi(x, uk) + dt * ek
 
         def step(x, inp):
             uk, ek = inp
-            x_next = x + dt * (sys.vector_field(x, uk) + ek)
-            return x_next, x
+            return advance(x, uk, ek), x
 
         x_last, xs = jax.lax.scan(step, scenario.x0, (u[:-1], proc[:-1]))
         x = jnp.concatenate([xs, x_last[None]], axis=0)
-        return x, x @ sys.C.T + meas
+        return x, outputs_of(sys, x, u) + meas
+    if discrete:  # noise-free iteration of the map
+        x_last, xs = jax.lax.scan(lambda x, uk: (f(x, uk), x), scenario.x0, u[:-1])
+        x = jnp.concatenate([xs, x_last[None]], axis=0)
+        return x, outputs_of(sys, x, u)
     if scenario.noise == "sde":
         brownian = diffrax.UnsafeBrownianPath(shape=(q,), key=k_proc)
-        drift = diffrax.ODETerm(lambda s, x, args: sys.vector_field(x, scenario.input(s)))
+        drift = diffrax.ODETerm(lambda s, x, args: f(x, scenario.input(s)))
         diffusion = diffrax.ControlTerm(lambda s, x, args: sys.E @ chol, brownian)
         sol = diffrax.diffeqsolve(
             diffrax.MultiTerm(drift, diffusion),
@@ -216,9 +271,9 @@ def _simulate_one(scenario: Scenario, key, t, u):
         )
         x = sol.ys
         v = jax.random.normal(k_meas, (n_steps + 1, q)) @ chol.T
-        return x, x @ sys.C.T + v @ sys.D.T
+        return x, outputs_of(sys, x, u) + v @ sys.D.T
     # none: tight adaptive ODE solve sampled on the grid
-    term = diffrax.ODETerm(lambda s, x, args: sys.vector_field(x, scenario.input(s)))
+    term = diffrax.ODETerm(lambda s, x, args: f(x, scenario.input(s)))
     sol = diffrax.diffeqsolve(
         term,
         diffrax.Dopri8(),
@@ -231,7 +286,7 @@ def _simulate_one(scenario: Scenario, key, t, u):
         max_steps=max(16 * n_steps, 4096),
     )
     x = sol.ys
-    return x, x @ sys.C.T
+    return x, outputs_of(sys, x, u)
 
 
 #: time steps whose noise is drawn in one fused loop before the Euler steps that use it
@@ -338,11 +393,22 @@ def noise_maps(scenario: Scenario) -> tuple:
 
 
 @eqx.filter_jit
-def _simulate_batch(scenario: Scenario, keys):
+def _simulate_batch(scenario: Scenario, keys, z=None):
     t = scenario.times
     u = scenario.inputs()
-    x, y = jax.vmap(lambda k: _simulate_one(scenario, k, t, u))(keys)
+    if z is None:
+        x, y = jax.vmap(lambda k: _simulate_one(scenario, k, t, u))(keys)
+    else:
+        x, y = jax.vmap(lambda k, zz: _simulate_one(scenario, k, t, u, zz))(keys, z)
     return t, x, y, u
+
+
+def has_fast_path(scenario: Scenario) -> bool:
+    """Whether ``scenario`` runs the seeds-last Philox path: the paper convention of a
+    control-affine system with linear output, one Euler step per sample."""
+    return (scenario.noise == "paper" and scenario.generator == "philox"
+            and isinstance(scenario.system, ControlAffineSystem)
+            and scenario.scheme == "euler" and scenario.substeps == 1)
 
 
 def simulate(scenario: Scenario, seeds: int | Sequence[int] = 1) -> Trajectory:
@@ -354,10 +420,15 @@ def simulate(scenario: Scenario, seeds: int | Sequence[int] = 1) -> Trajectory:
     from jaxobs.parallel import shard_seeds
 
     seed_arr = _as_seeds(seeds)
-    if scenario.noise == "paper" and scenario.generator == "philox":
+    if has_fast_path(scenario):
         from jaxobs.random import seed_key
 
         x, y = _paper_seeds_last(scenario, shard_seeds(seed_key(seed_arr)), noise_maps(scenario))
         return Trajectory(scenario.times, x, y, scenario.inputs(), jnp.asarray(seed_arr))
-    t, x, y, u = _simulate_batch(scenario, shard_seeds(seed_keys(seed_arr)))
+    z = None
+    if scenario.noise == "paper" and scenario.generator == "philox":  # a general model
+        from jaxobs.random import normal_block
+
+        z = shard_seeds(normal_block(seed_arr, scenario.n_steps + 1, scenario.system.n_noises))
+    t, x, y, u = _simulate_batch(scenario, shard_seeds(seed_keys(seed_arr)), z)
     return Trajectory(t, x, y, u, jnp.asarray(seed_arr))

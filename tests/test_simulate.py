@@ -1,4 +1,5 @@
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -84,3 +85,49 @@ def test_bad_seeds():
         simulate(sc, 0)
     with pytest.raises(JaxobsError, match="seeds"):
         simulate(sc, [0.5, 1.5])
+
+
+# ------------------------------------------------------- general models (issue 17)
+
+
+def test_a_state_space_model_of_the_arm_simulates_as_the_arm():
+    """The per-seed path of a StateSpaceModel (same f, C, E, D) gives the arm's seeds-last
+    Philox truth: the same draws (random.normal_block), the same Euler recursion."""
+    from jaxobs.systems.model import StateSpaceModel
+
+    sc = paper_scenario(t_final=0.03)
+    s = sc.system
+    model = StateSpaceModel(lambda x, u: s.vector_field(x, u), n_states=4, n_inputs=2, C=s.C,
+                            E=s.E, D=s.D)
+    a = simulate(sc, 3)
+    b = simulate(Scenario(model, sc.x0, sc.dt, sc.t_final, "paper", sc.noise_cov), 3)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_allclose(a.y, b.y, rtol=0, atol=1e-15)
+
+
+def test_discrete_and_nonlinear_output_models_simulate():
+    from jaxobs.systems.model import StateSpaceModel
+
+    model = StateSpaceModel(lambda x, u: 0.9 * x + u, n_states=1, n_inputs=1, time="discrete",
+                            measurement=lambda x, u: x**2, E=[[1.0, 0.0]], D=[[0.0, 1.0]])
+    sc = Scenario(model, [1.0], 1.0, 3.0, "paper", np.diag([0.0, 0.0]),
+                  input=lambda t: jnp.array([t]))
+    tr = simulate(sc, 1)
+    np.testing.assert_allclose(tr.x[0, :, 0], [1.0, 0.9, 1.81, 3.629], rtol=1e-14)
+    np.testing.assert_allclose(tr.y[0, :, 0], np.asarray(tr.x[0, :, 0]) ** 2, rtol=1e-14)
+    with pytest.raises(JaxobsError, match="^noise: 'sde' needs a continuous-time model"):
+        Scenario(model, [1.0], 1.0, 3.0, "sde")
+
+
+def test_a_continuous_model_with_rk4_substeps():
+    """x' = -x, noise-free paper convention with RK4 and 4 substeps: x_k = g^(4k), g = RK4's
+    amplification factor 1 - h + h^2/2 - h^3/6 + h^4/24 (h = 0.025)."""
+    from jaxobs.systems.model import StateSpaceModel
+
+    model = StateSpaceModel(lambda x, u: -x, n_states=1, C=[[1.0]])
+    sc = Scenario(model, [1.0], 0.1, 1.0, "paper", 0.0, scheme="rk4", substeps=4)
+    x = np.asarray(simulate(sc, 1).x[0, :, 0])
+    h = 0.025
+    g = 1 - h + h**2 / 2 - h**3 / 6 + h**4 / 24
+    np.testing.assert_allclose(x, g ** (4 * np.arange(11)), rtol=1e-13)
+    np.testing.assert_allclose(x, np.exp(-np.arange(11) * 0.1), rtol=1e-8)

@@ -123,42 +123,54 @@ def fallback_extra(est) -> dict:
 # ------------------------------------------------------------------------------- built-ins
 
 
-def _ekf_config(scenario, study, u, solver: str | None, substeps: int, P0=None):
+def _ekf_config(scenario, study, u, solver: str | None, substeps: int | None, P0=None,
+                scheme: str | None = None):
+    """The filters' ``EKFConfig``: the study file's statistics or the scenario's noise model;
+    the transition's scheme and substeps default to the scenario's (its truth's)."""
     from jaxobs.estimators import ekf as E
 
     n, p = scenario.system.n_states, scenario.system.n_outputs
     solver = solver or "tsit5"
+    scheme = getattr(scenario, "scheme", "euler") if scheme is None else scheme
+    substeps = getattr(scenario, "substeps", 1) if substeps is None else substeps
     if study is not None:  # the study file's filter statistics (paper convention)
         c = study.ekf
         return E.ekf_config(scenario.system, scenario.dt, c.process_variance * scenario.dt
                             * np.eye(n), c.measurement_variance * np.eye(p),
                             c.p0 * np.eye(n) if P0 is None else P0,
-                            solver=solver, substeps=substeps, use_input=_uses_input(u))
+                            solver=solver, substeps=substeps, use_input=_uses_input(u),
+                            scheme=scheme)
     Q, R = E.noise_statistics(scenario)
     if np.linalg.eigvalsh(R).min() <= 0:
         raise JaxobsError("the scenario's measurement noise covariance D Sigma D^T is singular "
                           "(one noise shared by all outputs): give the filter's R explicitly "
                           "(a study file's [ekf] table, or separate noise maps)")
     return E.ekf_config(scenario.system, scenario.dt, Q, R, P0, solver=solver,
-                        substeps=substeps, use_input=_uses_input(u))
+                        substeps=substeps, use_input=_uses_input(u), scheme=scheme)
 
 
 def _ekf_prepare(form: str):
     def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                solver: str | None = None, substeps: int = 1, x0_hat=None, P0=None, **unused):
+                solver: str | None = None, substeps: int | None = None, x0_hat=None, P0=None,
+                scheme: str | None = None, **unused):
         from jaxobs.estimators import ekf as E
 
         _no_options(unused, form)
-        cfg = _ekf_config(scenario, study, u, solver, substeps, P0)
+        cfg = _ekf_config(scenario, study, u, solver, substeps, P0, scheme)
         build = E.ekf_seeds_last if form == "ekf" else E.ekf_cd_seeds_last
         est = build(scenario.system, cfg)
         run, comp = compiled_runner(est, t, u if cfg.use_input else None, chunk,
                                     scenario.system.n_outputs, x0_hat)
         extra = {"filter": {"form": "kalman-bucy" if form == "ekf" else "continuous-discrete",
-                            "Q_intensity": cfg.Q.tolist(), "Q_per_step": (cfg.Q * cfg.dt).tolist(),
+                            "Q_intensity": cfg.Q.tolist(),
+                            "Q_per_step": np.asarray(
+                                E.process_covariance(scenario.system, cfg)).tolist(),
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist(),
                             **({"solver": cfg.solver, "substeps": cfg.substeps}
-                               if form == "ekf-cd" else {})},
+                               if form == "ekf-cd" else {}),
+                            **({"scheme": cfg.scheme, "substeps": cfg.substeps}
+                               if form == "ekf" and (cfg.scheme, cfg.substeps) != ("euler", 1)
+                               else {})},
                  "compile_seconds": comp, **fallback_extra(est)}
         return Prepared(lambda y: (t, run(y)), extra)
 
@@ -176,8 +188,13 @@ def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUN
                   x0_hat=None,
                   **unused):
     from jaxobs.estimators import nlpv as NL
+    from jaxobs.systems.base import ControlAffineSystem
 
     _no_options(unused, "nlpv")
+    if not isinstance(scenario.system, ControlAffineSystem):
+        raise JaxobsError(f"nlpv: the NLPV observer needs a control-affine system "
+                          f"(ControlAffineSystem), got a {type(scenario.system).__name__} "
+                          "(use ekf, ekf-cd, iekf or ukf)")
     if design is None:
         raise JaxobsError("nlpv: a design is required (jaxobs.design.io.load_design, or "
                           "study.montecarlo.default_design())")
@@ -467,12 +484,14 @@ def _filter_prepare(form: str):
     """UKF / iterated EKF entries: the EKF's noise statistics, their seeds-last layouts."""
 
     def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                iterations: int = 2, x0_hat=None, P0=None, **unused):
+                iterations: int = 2, x0_hat=None, P0=None, scheme: str | None = None,
+                substeps: int | None = None, **unused):
+        from jaxobs.estimators import ekf as E
         from jaxobs.estimators import iekf as IE
         from jaxobs.estimators import ukf as UK
 
         _no_options(unused, form)
-        cfg = _ekf_config(scenario, study, u, None, 1, P0)
+        cfg = _ekf_config(scenario, study, u, None, substeps, P0, scheme)
         if form == "ukf":
             est = UK.ukf_seeds_last(scenario.system, cfg)
             settings = {"form": "ukf", **UK.UKFParams()._asdict()}
@@ -481,8 +500,11 @@ def _filter_prepare(form: str):
             settings = {"form": "iekf", "iterations": iterations}
         run, comp = compiled_runner(est, t, u if cfg.use_input else None, chunk,
                                     scenario.system.n_outputs, x0_hat)
-        extra = {"filter": {**settings, "Q_per_step": (cfg.Q * cfg.dt).tolist(),
-                            "R": cfg.R.tolist(), "P0": cfg.P0.tolist()},
+        extra = {"filter": {**settings, "Q_per_step": np.asarray(
+                                E.process_covariance(scenario.system, cfg)).tolist(),
+                            "R": cfg.R.tolist(), "P0": cfg.P0.tolist(),
+                            **({"scheme": cfg.scheme, "substeps": cfg.substeps}
+                               if (cfg.scheme, cfg.substeps) != ("euler", 1) else {})},
                  "compile_seconds": comp, **fallback_extra(est)}
         return Prepared(lambda y: (t, run(y)), extra)
 

@@ -49,6 +49,7 @@ def load_factory(spec: str, *, what: str = "--system"):
     ``ControlAffineSystem``; ``what`` (the flag or key) heads every error."""
     from jaxobs.simulate import Scenario
     from jaxobs.systems.base import ControlAffineSystem
+    from jaxobs.systems.model import StateSpaceModel
 
     module, sep, attr = str(spec).partition(":")
     if not sep or not module or not attr or ":" in attr:
@@ -66,9 +67,9 @@ def load_factory(spec: str, *, what: str = "--system"):
     except Exception as exc:
         raise JaxobsError(f"{what}: {spec}() raised {type(exc).__name__}: "
                           f"{exc}".splitlines()[0]) from None
-    if not isinstance(obj, (Scenario, ControlAffineSystem)):
+    if not isinstance(obj, (Scenario, ControlAffineSystem, StateSpaceModel)):
         raise JaxobsError(f"{what}: {spec}() returned a {type(obj).__name__}, expected a "
-                          "jaxobs ControlAffineSystem or Scenario")
+                          "jaxobs ControlAffineSystem, StateSpaceModel or Scenario")
     return obj
 
 
@@ -94,4 +95,7 @@ def user_scenario(obj, *, dt: float, t_final: float, x0=None, noise: str | None 
         cov = variance * np.eye(q)
     else:
         cov = None if base is None else np.asarray(base.noise_cov)
-    return Scenario(system, x0, dt, t_final, noise, cov, None if base is None else base.input)
+    if base is None:
+        return Scenario(system, x0, dt, t_final, noise, cov)
+    return Scenario(system, x0, dt, t_final, noise, cov, base.input, base.generator,
+                    scheme=base.scheme, substeps=base.substeps)
