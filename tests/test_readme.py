@@ -10,7 +10,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 def test_readme_snippets_run_in_order(capsys):
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
-    assert len(blocks) == 4  # three snippets that continue each other, then a user's module
+    assert len(blocks) == 5  # four snippets that continue each other, then a user's module
     ns: dict = {}
     for i, block in enumerate(blocks):
         exec(compile(block, f"README.md python block {i + 1}", "exec"), ns)
@@ -19,4 +19,6 @@ def test_readme_snippets_run_in_order(capsys):
     err = ns["err"]
     assert err.shape == (1000, 2) and np.all(np.isfinite(err))
     assert capsys.readouterr().out.startswith("True [")
+    assert set(ns["rmse"]) == {"ekf", "iekf", "ukf"}  # the general model's filters, NaN gap
+    assert all(0 < v < 0.2 for v in ns["rmse"].values()), ns["rmse"]
     assert ns["pendulum"]().state_names == ("angle", "rate")  # the module's factory

@@ -97,3 +97,39 @@ def test_montecarlo_runs_a_user_system(user_module, tmp_path):
     assert got["dt"] == 0.01 and got["noise_maps"] == "separate" and got["diverged"] == 0
     # the EKF tracks the measured angle (R = 0.1): a wrong system or grid would not
     assert 0 < got["windows"]["0-0.2"]["median"][0] < 0.2
+
+
+SIN_PENDULUM = '''
+import jax.numpy as jnp
+import numpy as np
+from jaxobs.simulate import Scenario
+from jaxobs.systems.model import StateSpaceModel
+
+
+def scenario():
+    model = StateSpaceModel(lambda x, u: jnp.array([x[1], -9.8 * jnp.sin(x[0])]), n_states=2,
+                            measurement=lambda x, u: jnp.sin(x[:1]), state_names=("angle", "rate"))
+    return Scenario(model, [0.5, 0.0], 0.01, 1.0, "paper", np.diag([0.01, 0.01, 0.01]),
+                    scheme="rk4", substeps=2)
+'''
+
+
+@pytest.mark.parametrize("estimator", ["ekf", "ekf-cd", "iekf", "ukf"])
+def test_montecarlo_runs_a_general_model(estimator, tmp_path, monkeypatch, capsys):
+    """A StateSpaceModel (y = sin(angle), RK4 substeps) through `montecarlo --system`."""
+    import sys
+
+    name = "jaxobs_test_sin_pendulum"
+    (tmp_path / f"{name}.py").write_text(SIN_PENDULUM)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    argv = ["montecarlo", "--system", f"{name}:scenario", "--estimator", estimator,
+            "--seeds", "3", "--dt", "0.01", "--t-final", "0.2", "--out", "mc.json"]
+    assert main(argv) == 0
+    got = json.loads((tmp_path / "mc.json").read_text())
+    assert got["state_names"] == ["angle", "rate"] and got["diverged"] == 0
+    assert 0 < got["windows"]["0-0.2"]["median"][0] < 0.2
+    if estimator != "ekf-cd":  # the filters' transition: the truth's scheme
+        assert (got["filter"]["scheme"], got["filter"]["substeps"]) == ("rk4", 2)
+    assert main(argv[:4] + ["nlpv"] + argv[5:]) == 2
+    assert "nlpv" in capsys.readouterr().err

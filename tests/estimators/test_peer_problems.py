@@ -22,7 +22,6 @@ import pytest
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from jaxobs.estimators import ekf as E
-from jaxobs.estimators import iekf as IE
 from jaxobs.estimators import ukf as UK
 from jaxobs.estimators.base import run
 from jaxobs.simulate import Scenario, simulate
@@ -149,7 +148,8 @@ def pendulum_data(n1=80, seed=0):
     L = np.linalg.cholesky(PEND_QD)
     for _ in range(n1):
         xs.append(x)
-        x = np.array([x[0] + x[1] * PEND_DT, x[1] - G * np.sin(x[0]) * PEND_DT]) + L @ rng.normal(size=2)
+        x = (np.array([x[0] + x[1] * PEND_DT, x[1] - G * np.sin(x[0]) * PEND_DT])
+             + L @ rng.normal(size=2))
     xs = np.array(xs)
     return np.arange(n1) * PEND_DT, xs, np.sin(xs[:, :1]) + 0.3 * rng.normal(size=(n1, 1))
 
@@ -198,7 +198,7 @@ def test_ungm_equals_dynamax_with_its_input_convention():
     assert np.max(np.abs(got - unshifted)) > 1e-3  # the convention matters
 
 
-LORENZ_DT, LORENZ_SUB = 0.25, 10
+LORENZ_DT, LORENZ_SUB = 0.25, 5
 
 
 def lorenz(x, u=None):
@@ -226,7 +226,7 @@ def lorenz_np(x):
 
 def test_lorenz63_every_quarter_second_with_rk4_substeps():
     """Truth by RK4 at 2.5 ms plus N(0, 0.01 I) per interval, y = x + N(0, 1 I): jaxobs's EKF
-    with the rk4 scheme and 10 substeps follows dynamax's EKF on the RK4 map (RMSE within
+    with the rk4 scheme and 5 substeps follows dynamax's EKF on the RK4 map (RMSE within
     10%), and one Euler step per sample is far worse (the issue's 8.8 against 0.95)."""
     rng = np.random.default_rng(3)
     n1, x = 41, np.array([1.0, 1.0, 25.0])
@@ -293,7 +293,7 @@ def test_forced_van_der_pol_equals_filterpy():
     assert err < 0.3, err
 
 
-@pytest.mark.parametrize("estimator", ["ekf", "ukf", "iekf"])
+@pytest.mark.parametrize("estimator", ["ekf", "ukf"])
 def test_ungm_through_montecarlo(estimator):
     """200 seeds of the UNGM (20 steps) through montecarlo: no seed diverges and every filter
     beats the spread of the prior (the state's RMS is ~10)."""

@@ -35,7 +35,8 @@ def test_installed_package_factory():
     ("{m}:missing", "has no attribute 'missing'"),
     ("{m}:not_callable", "is a int, expected a function"),
     ("{m}:broken", "raised RuntimeError: no pendulum today"),
-    ("{m}:wrong", "returned a int, expected a jaxobs ControlAffineSystem or Scenario"),
+    ("{m}:wrong",
+     "returned a int, expected a jaxobs ControlAffineSystem, StateSpaceModel or Scenario"),
 ])
 def test_bad_specs(user_module, spec, message):
     with pytest.raises(JaxobsError, match="^--system: .*" + message.replace("(", r"\(")):
