@@ -22,8 +22,9 @@ import pytest
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from jaxobs.estimators import ekf as E
+from jaxobs.estimators import iekf as IE
 from jaxobs.estimators import ukf as UK
-from jaxobs.estimators.base import run
+from jaxobs.estimators.base import run, run_batched
 from jaxobs.simulate import Scenario, simulate
 from jaxobs.study.montecarlo import montecarlo
 from jaxobs.systems.model import StateSpaceModel
@@ -98,8 +99,10 @@ def test_radar_ukf_equals_filterpy():
 def test_iekf_beats_ekf_on_the_range_tracker_started_far_from_the_truth():
     """A target at constant velocity in the plane, ranged (sd 1) by two stations 60 apart,
     the start 50 off with a wide prior: over 200 seeds (10 steps) the EKF's first updates
-    follow the range linearized at the far start, the IEKF's Gauss-Newton steps reach the
-    ranges' intersection. Measured: median position errors EKF (2.15, 2.47), IEKF (0.61, 0.45)."""
+    follow the range linearized at the far start, the IEKF's (5 Gauss-Newton steps) reach the
+    ranges' intersection. Measured through montecarlo (same seeds, RMS over 0..1 s, median):
+    EKF (2.15, 2.47), IEKF (0.61, 0.45); here the per-seed filters under vmap (cheaper to
+    compile)."""
     stations = jnp.array([[0.0, 0.0], [60.0, 0.0]])
     F = np.eye(4) + 0.1 * np.eye(4, k=2)
     model = StateSpaceModel(
@@ -109,10 +112,14 @@ def test_iekf_beats_ekf_on_the_range_tracker_started_far_from_the_truth():
         D=np.hstack([np.zeros((2, 4)), np.eye(2)]))
     sc = Scenario(model, [20.0, 40.0, 1.0, -1.0], 0.1, 1.0, "paper",
                   np.diag([0, 0, 0.01, 0.01, 1.0, 1.0]))
-    start = {"x0_hat": np.array([-10.0, 70.0, 0, 0]), "P0": np.diag([40.0**2] * 2 + [4, 4])}
-    med = {name: np.asarray(montecarlo(name, scenario=sc, seeds=200, windows=[(0.0, 1.0)],
-                                       chunk=200, **start, **kw)["windows"]["0-1"]["median"])
-           for name, kw in (("ekf", {}), ("iekf", {"iterations": 5}))}
+    tr = simulate(sc, 200)
+    cfg = E.config_for(sc, P0=np.diag([40.0**2] * 2 + [4, 4]))
+    x0_hat = np.array([-10.0, 70.0, 0, 0])
+    med = {}
+    for name, est in (("ekf", E.ekf(model, cfg)), ("iekf", IE.iekf(model, cfg, 5))):
+        x_hat = run_batched(est, tr.y, tr.t, x0_hat=x0_hat).x_hat
+        assert np.all(np.isfinite(x_hat))
+        med[name] = np.median(np.sqrt(np.mean((x_hat - tr.x) ** 2, axis=1)), axis=0)
     assert np.all(med["iekf"][:2] < 0.5 * med["ekf"][:2]), med
 
 
