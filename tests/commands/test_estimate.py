@@ -133,3 +133,24 @@ def test_montecarlo_runs_a_general_model(estimator, tmp_path, monkeypatch, capsy
         assert (got["filter"]["scheme"], got["filter"]["substeps"]) == ("rk4", 2)
     assert main(argv[:4] + ["nlpv"] + argv[5:]) == 2
     assert "nlpv" in capsys.readouterr().err
+
+
+def test_estimate_runs_a_general_model(tmp_path, monkeypatch):
+    """`jaxobs estimate` with a StateSpaceModel factory (y = sin(angle)) on a user's CSV."""
+    import sys
+
+    name = "jaxobs_test_sin_pendulum"
+    (tmp_path / f"{name}.py").write_text(SIN_PENDULUM)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    t = np.arange(21) * 0.01
+    y = np.sin(0.5 * np.cos(3.13 * t)) + 0.01 * np.random.default_rng(0).normal(size=21)
+    (tmp_path / "y.csv").write_text("t,s\n" + "".join(f"{a!r},{b!r}\n" for a, b in
+                                                      zip(t.tolist(), y.tolist(), strict=True)))
+    argv = ["estimate", "--system", f"{name}:scenario", "--data", "y.csv", "--estimator", "iekf",
+            "--x0-hat", "0.5,0", "--out", "x.csv"]
+    assert main(argv) == 0
+    lines = (tmp_path / "x.csv").read_text().splitlines()
+    assert lines[0] == "t,angle,rate" and len(lines) == 22
+    angle = np.array([float(r.split(",")[1]) for r in lines[1:]])
+    assert np.max(np.abs(angle - 0.5 * np.cos(3.13 * t))) < 0.05
