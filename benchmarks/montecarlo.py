@@ -4,8 +4,14 @@ Runs ``python -m jaxobs montecarlo --estimator ekf --seeds S --out <tmp>.json`` 
 times (a fresh process each: imports, compilation, truth simulation, estimation, statistics and
 the JSON all included) and prints, as medians:
 
-- the command's wall time and its estimator's own time (``estimator_seconds`` of the same JSON),
-  with their ratio (target <= 2.5);
+- the command's wall time and its estimator's own time, with their ratio (target <= 2.5). The
+  command runs the EKF fused with the truth and the errors (one pass per chunk,
+  ``study.montecarlo.fused_errors``), so its JSON has no estimator time of its own
+  (``estimator_seconds`` is null, ``pass_seconds`` is the pass): the estimator's own time is
+  measured here, in this process, as the command runs it unfused (``compiled_runner``: the
+  seeds-last EKF compiled for the command's chunk) on --baseline-steps steps of simulated
+  measurements, scaled to the command's seed-steps; a JSON that has ``estimator_seconds`` (an
+  unfused run) is used as it is;
 - a plain ``vmap`` of the per-seed EKF (``base.run_batched``, the usual way to batch a JAX filter)
   over the same S seeds, timed on the first ``--baseline-steps`` steps and scaled to the
   command's S x N seed-steps (ns per seed-step times seed-steps), and the ratio of the command's
@@ -63,6 +69,25 @@ def plain_vmap_ns(seeds: int, steps: int, repeats: int) -> float:
     return float(np.median(times)) / (seeds * (steps + 1)) * 1e9
 
 
+def estimator_ns(seeds: int, chunk: int, steps: int, repeats: int) -> float:
+    """ns per seed-step of the EKF alone as the unfused command runs it (``compiled_runner`` on
+    chunks of ``chunk`` seeds), on ``steps`` steps."""
+    from jaxobs.study.montecarlo import compiled_runner
+
+    sc = paper_scenario(t_final=steps * 1e-3)
+    chunk = min(chunk, seeds)
+    traj = simulate(sc, chunk)
+    est = E.ekf_seeds_last(sc.system, E.config_for(sc))
+    run, _ = compiled_runner(est, traj.t, None, chunk, sc.system.n_outputs)
+    run(traj.y)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run(traj.y)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) / (chunk * (steps + 1)) * 1e9
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=4000)
@@ -75,23 +100,36 @@ def main() -> None:
           f"load average {load:.2f}")
     runs = command_runs(args.seeds, args.t_final, args.repeats)
     wall = float(np.median([w for w, _ in runs]))
-    med = {k: float(np.median([r[k] for _, r in runs]))
+    med = {k: (float(np.median([r[k] for _, r in runs])) if runs[0][1].get(k) is not None
+               else None)
            for k in ("wall_seconds", "estimator_seconds", "compile_seconds", "simulate_seconds",
-                     "metrics_seconds")}
+                     "metrics_seconds", "pass_seconds")}
     seed_steps = args.seeds * round(args.t_final / 1e-3)
-    plain_ns = plain_vmap_ns(args.seeds, min(args.baseline_steps, round(args.t_final / 1e-3)),
-                             args.repeats)
+    base_steps = min(args.baseline_steps, round(args.t_final / 1e-3))
+    if med["estimator_seconds"] is None:  # fused: the estimator alone, measured here
+        est_ns = estimator_ns(args.seeds, runs[0][1]["chunk"], base_steps, args.repeats)
+        est_s, est_how = est_ns * seed_steps * 1e-9, f"measured here, {base_steps} steps scaled"
+    else:
+        est_s, est_how = med["estimator_seconds"], "the JSON's estimator_seconds"
+    plain_ns = plain_vmap_ns(args.seeds, base_steps, args.repeats)
     plain_s = plain_ns * seed_steps * 1e-9
     print(f"jaxobs montecarlo --estimator ekf --seeds {args.seeds} --t-final {args.t_final:g} "
           f"(median of {args.repeats} processes)")
     print(f"  command wall       : {wall:8.2f} s  ({wall / seed_steps * 1e9:6.1f} ns/seed-step)")
-    print(f"  inside (JSON)      : wall {med['wall_seconds']:.2f} s = estimator "
-          f"{med['estimator_seconds']:.2f} + compile {med['compile_seconds']:.2f} + simulate "
-          f"{med['simulate_seconds']:.2f} + metrics {med['metrics_seconds']:.2f} + rest")
+    if med["pass_seconds"] is not None:
+        print(f"  inside (JSON)      : wall {med['wall_seconds']:.2f} s = fused pass (truth, "
+              f"estimator, errors) {med['pass_seconds']:.2f} + compile "
+              f"{med['compile_seconds']:.2f} + rest")
+    else:
+        print(f"  inside (JSON)      : wall {med['wall_seconds']:.2f} s = estimator "
+              f"{med['estimator_seconds']:.2f} + compile {med['compile_seconds']:.2f} + simulate "
+              f"{med['simulate_seconds']:.2f} + metrics {med['metrics_seconds']:.2f} + rest")
+    print(f"  estimator alone    : {est_s:8.2f} s  ({est_how})")
     print(f"  plain vmap EKF     : {plain_s:8.2f} s  ({plain_ns:6.1f} ns/seed-step on "
           f"{args.baseline_steps} steps, scaled to {seed_steps:.3g} seed-steps)")
-    print(f"  command / estimator: {wall / med['estimator_seconds']:6.2f}x   (target <= 2.5)")
+    print(f"  command / estimator: {wall / est_s:6.2f}x   (target <= 2.5)")
     print(f"  command / plain    : {wall / plain_s:6.3f}x   (target <= 0.2)")
+    print(f"  load average after : {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

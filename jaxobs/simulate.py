@@ -266,45 +266,72 @@ def seeds_last_field(system: ControlAffineSystem, n_seeds: int) -> Callable:
                   jax.ShapeDtypeStruct((system.n_inputs,), jnp.float64))
 
 
+def block_keys(key, steps: int) -> tuple:
+    """The Philox key words of ``key`` (``jaxobs.random.seed_key``, S seeds) tiled for a block of
+    ``steps`` time steps, and each entry's step offset: ((lo, hi), offsets), each (steps * S,)."""
+    n_seeds = key[0].shape[0]
+    return tuple(jnp.tile(k, steps) for k in key), jnp.repeat(jnp.arange(steps), n_seeds)
+
+
+def block_pairs(tiled, start, n_pairs: int) -> list:
+    """The noise pairs of time steps start..start+T-1 (``tiled`` = ``block_keys(key, T)``): one
+    complex (T * S,) array per pair, step-major (``jaxobs.random.normal_pairs``)."""
+    from jaxobs.random import normal_pairs
+
+    flat, offsets = tiled
+    return normal_pairs(flat, start + offsets, n_pairs)
+
+
+def euler_step(scenario: Scenario, maps, n_seeds: int) -> Callable:
+    """The paper convention's step on seeds-last arrays: (x (n, S), pairs, u (s,)) -> (x_next
+    (n, S), y (p, S)), with ``pairs`` this step's noise (complex (S,) arrays, draw 2j the real
+    part of pair j) and ``maps`` = ``noise_maps(scenario)``: x_next = x + dt (f(x, u) + E w),
+    y = C x + D w."""
+    ec, dc, c = maps
+    sys = scenario.system
+    n, q, dt = sys.n_states, sys.n_noises, scenario.dt
+    field = seeds_last_field(sys, n_seeds)
+
+    def step(x, pairs, uk):
+        zk = [part(a) for a in pairs for part in (jnp.real, jnp.imag)][:q]
+        e = rows_times(ec, zk)
+        f = field(x, uk)
+        x_next = jnp.stack([x[r] + dt * (f[r] + e[r]) for r in range(n)])
+        y = jnp.stack([a + d for a, d in zip(rows_times(c, x), rows_times(dc, zk), strict=True)])
+        return x_next, y
+
+    return step
+
+
 @eqx.filter_jit
 def _paper_seeds_last(scenario: Scenario, key, maps):
     """The paper convention with Philox draws: x, y seeds-first (S, N+1, n), (S, N+1, p).
 
     One scan over blocks of ``NOISE_BLOCK`` steps: the block's draws (one complex (T, S) array per
-    pair, ``jaxobs.random.normal_pairs``), T Euler steps on seeds-last states (n, S),
-    and the block's states and outputs written seeds-first into the result buffers. ``maps`` =
+    pair, ``block_pairs``), T Euler steps on seeds-last states (n, S) (``euler_step``), and the
+    block's states and outputs written seeds-first into the result buffers. ``maps`` =
     (E sqrt(cov), D sqrt(cov), C) as ``constant_rows``, so structural zeros cost nothing.
     """
-    from jaxobs.random import normal_pairs
-
-    ec, dc, c = maps
     sys = scenario.system
     n_seeds = key[0].shape[0]
     n, p, q = sys.n_states, sys.n_outputs, sys.n_noises
-    n1, dt = scenario.n_steps + 1, scenario.dt
+    n1 = scenario.n_steps + 1
     T = min(NOISE_BLOCK, n1)
     blocks = -(-n1 // T)
     u = scenario.inputs()
     u = jnp.concatenate([u, jnp.broadcast_to(u[-1:], (blocks * T - n1, u.shape[1]))])
     u = u.reshape(blocks, T, -1)
-    field = seeds_last_field(sys, n_seeds)
-    flat_key = tuple(jnp.tile(k, T) for k in key)
-    offsets = jnp.repeat(jnp.arange(T), n_seeds)
+    step = euler_step(scenario, maps, n_seeds)
+    tiled = block_keys(key, T)
 
     def block(carry, inp):
         x, xs, ys = carry
         b, ub = inp
-        pairs = [zp.reshape(T, n_seeds)
-                 for zp in normal_pairs(flat_key, b * T + offsets, -(-q // 2))]
+        pairs = [zp.reshape(T, n_seeds) for zp in block_pairs(tiled, b * T, -(-q // 2))]
 
         def euler(x, inp):
             zp, uk = inp
-            zk = [part(a) for a in zp for part in (jnp.real, jnp.imag)][:q]
-            e = rows_times(ec, zk)
-            f = field(x, uk)
-            x_next = jnp.stack([x[r] + dt * (f[r] + e[r]) for r in range(n)])
-            y = jnp.stack([a + d for a, d in zip(rows_times(c, x), rows_times(dc, zk),
-                                                 strict=True)])
+            x_next, y = step(x, zp, uk)
             return x_next, (x, y)
 
         x, (xb, yb) = jax.lax.scan(euler, x, (pairs, ub))

@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -143,24 +144,38 @@ def _ekf_config(scenario, study, u, solver: str | None, substeps: int, P0=None):
                         substeps=substeps, use_input=_uses_input(u))
 
 
-def _ekf_prepare(form: str):
-    def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                solver: str | None = None, substeps: int = 1, x0_hat=None, P0=None, **unused):
+def _ekf_build(form: str):
+    """The seeds-last EKF (``form`` "ekf" or "ekf-cd") for a scenario: (est, uses_input, the
+    settings to record); the prepare below compiles it, the fused pass (``fused_errors``) runs
+    its step inside the truth's scan."""
+    def build(scenario, u, *, study=None, solver: str | None = None, substeps: int = 1,
+              P0=None, **unused):
         from jaxobs.estimators import ekf as E
 
         _no_options(unused, form)
         cfg = _ekf_config(scenario, study, u, solver, substeps, P0)
-        build = E.ekf_seeds_last if form == "ekf" else E.ekf_cd_seeds_last
-        est = build(scenario.system, cfg)
-        run, comp = compiled_runner(est, t, u if cfg.use_input else None, chunk,
-                                    scenario.system.n_outputs, x0_hat)
+        make = E.ekf_seeds_last if form == "ekf" else E.ekf_cd_seeds_last
+        est = make(scenario.system, cfg)
         extra = {"filter": {"form": "kalman-bucy" if form == "ekf" else "continuous-discrete",
                             "Q_intensity": cfg.Q.tolist(), "Q_per_step": (cfg.Q * cfg.dt).tolist(),
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist(),
                             **({"solver": cfg.solver, "substeps": cfg.substeps}
                                if form == "ekf-cd" else {})},
-                 "compile_seconds": comp, **fallback_extra(est)}
-        return Prepared(lambda y: (t, run(y)), extra)
+                 **fallback_extra(est)}
+        return est, cfg.use_input, extra
+
+    return build
+
+
+def _prepare_of(build: Callable):
+    """A registry ``prepare`` from a seeds-last builder: the estimator compiled for ``chunk``
+    seeds (``compiled_runner``)."""
+    def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK, x0_hat=None,
+                **options):
+        est, use_input, extra = build(scenario, u, study=study, **options)
+        run, comp = compiled_runner(est, t, u if use_input else None, chunk,
+                                    scenario.system.n_outputs, x0_hat)
+        return Prepared(lambda y: (t, run(y)), {**extra, "compile_seconds": comp})
 
     return prepare
 
@@ -203,9 +218,9 @@ def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUN
     return Prepared(lambda y: (t, run(y)), extra)
 
 
-register_estimator("ekf", _ekf_prepare("ekf"),
+register_estimator("ekf", _prepare_of(_ekf_build("ekf")),
                    description="continuous-time (Kalman-Bucy) EKF, Euler transition")
-register_estimator("ekf-cd", _ekf_prepare("ekf-cd"),
+register_estimator("ekf-cd", _prepare_of(_ekf_build("ekf-cd")),
                    description="continuous-discrete EKF, diffrax moment ODEs between samples")
 register_estimator("nlpv", _nlpv_prepare, needs_design=True,
                    description="NLPV observer with L(theta) from a Theorem 1 design")
@@ -258,7 +273,7 @@ def default_windows(t_final: float) -> tuple[tuple[float, float], ...]:
 
 def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chunk: int,
                 progress: Callable[[int, int], None] | None = None, trajectories=(),
-                chunk_ids=None, **options) -> dict[str, Any]:
+                chunk_ids=None, fuse: bool = True, **options) -> dict[str, Any]:
     """Per-seed L2 errors of ``estimator`` on the seeds ``seed_ids`` of ``scenario``, streamed.
 
     Per chunk of ``chunk`` seeds (the last one padded with its last seed, so everything compiles
@@ -270,6 +285,9 @@ def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chu
     called with done = 0 before the estimator compiles, then after every chunk.
     ``chunk_ids``: run only these chunks (seed_ids[c*chunk:(c+1)*chunk]; default all); then
     "errors" and "diverged" are lists, one array per chunk run (``parallel.gather_chunks``).
+    With ``fuse`` (default) and a ``fusable`` run, each chunk is one pass (``fused_errors``):
+    then "pass_seconds" holds its time, truth, estimator and errors together, and the estimator,
+    simulation and metrics seconds are None (they are not separable).
     """
     from jaxobs.metrics import window_errors, window_weights
     from jaxobs.simulate import simulate
@@ -279,6 +297,9 @@ def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chu
     if everything:
         chunk_ids = range(-(-len(seed_ids) // chunk))
     total = sum(len(seed_ids[c * chunk:(c + 1) * chunk]) for c in chunk_ids)
+    if fuse and fusable(estimator, scenario, trajectories):
+        return _seed_errors_fused(estimator, scenario, seed_ids, windows, chunk, progress,
+                                  chunk_ids, everything, total, options)
     keep = {int(s) for s in trajectories}
     errors, bad, kept = [], [], {}
     sim_s = est_s = met_s = 0.0
@@ -324,7 +345,142 @@ def seed_errors(estimator: str, scenario, seed_ids, windows, *, design=None, chu
         errors, bad = np.concatenate(errors), np.concatenate(bad)
     return {"errors": errors, "diverged": bad, "extra": extra, "seeds_run": total,
             "simulate_seconds": sim_s, "estimator_seconds": est_s, "metrics_seconds": met_s,
-            "compile_seconds": comp_s, "trajectories": kept}
+            "compile_seconds": comp_s, "trajectories": kept, "pass_seconds": None}
+
+
+def _seed_errors_fused(estimator, scenario, seed_ids, windows, chunk, progress, chunk_ids,
+                       everything, total, options) -> dict[str, Any]:
+    """``seed_errors`` by ``fused_errors``: one pass per chunk."""
+    if progress is not None:
+        progress(0, total)
+    run, extra, comp_s = fused_errors(estimator, scenario, chunk, windows, **options)
+    errors, bad, pass_s, done = [], [], 0.0, 0
+    for c in chunk_ids:
+        ids = seed_ids[c * chunk:(c + 1) * chunk]
+        r0 = time.perf_counter()
+        l2, div = run(ids)
+        pass_s += time.perf_counter() - r0
+        errors.append(l2)
+        bad.append(div)
+        done += len(ids)
+        if progress is not None:
+            progress(done, total)
+    if everything:
+        errors, bad = np.concatenate(errors), np.concatenate(bad)
+    return {"errors": errors, "diverged": bad, "extra": {**extra, "fused": True},
+            "seeds_run": total, "simulate_seconds": None, "estimator_seconds": None,
+            "metrics_seconds": None, "compile_seconds": comp_s, "trajectories": {},
+            "pass_seconds": pass_s}
+
+
+def fusable(estimator: str, scenario, trajectories=()) -> bool:
+    """Whether ``seed_errors`` runs ``estimator`` in one pass with the truth (``fused_errors``):
+    a ``FUSED_BUILDERS`` entry, the paper convention with Philox noise, no trajectories kept."""
+    return (estimator in FUSED_BUILDERS and scenario.noise == "paper"
+            and scenario.generator == "philox" and not tuple(trajectories))
+
+
+def _fused_pass(scenario, key, maps, est, x0_hat, u, weights, covering):
+    """Truth, estimator and window errors of one chunk in one scan over time (``fused_errors``):
+    (l2 (S, W, n), diverged (S,)). ``u`` (N+1, s) or None (no input term); ``weights`` (W, N+1);
+    ``covering``: a window weighing every sample (its finiteness gives the flags) or None."""
+    from jaxobs.estimators.base import Observation
+    from jaxobs.simulate import NOISE_BLOCK, block_keys, block_pairs, euler_step
+
+    sys = scenario.system
+    n_seeds = key[0].shape[0]
+    n, q = sys.n_states, sys.n_noises
+    n1 = scenario.n_steps + 1
+    T = min(NOISE_BLOCK, n1)
+    full, rest = divmod(n1, T)
+    t, u_all = scenario.times, scenario.inputs()
+    truth = euler_step(scenario, maps, n_seeds)
+    n_pairs = -(-q // 2)
+    weights = jnp.asarray(weights)
+
+    def step(carry, inp):
+        x, state, acc, tot = carry
+        zp, tk, uk, wk = inp
+        x_next, y = truth(x, zp, uk)
+        state, out = est.step(state, Observation(tk, y, None if u is None else uk))
+        e2 = (x - out.x_hat) ** 2  # (n, S)
+        acc = acc + wk[:, None, None] * e2[None]
+        if tot is not None:
+            tot = tot + jnp.sum(e2, axis=0)
+        return (x_next, state, acc, tot), None
+
+    def block(carry, start, m, tiled, tb, ub, wb):
+        pairs = [zp.reshape(m, n_seeds) for zp in block_pairs(tiled, start, n_pairs)]
+        carry, _ = jax.lax.scan(step, carry, (pairs, tb, ub, wb))
+        return carry
+
+    tiled = block_keys(key, T)
+
+    def body(carry, inp):
+        b, tb, ub, wb = inp
+        return block(carry, b * T, T, tiled, tb, ub, wb), None
+
+    x0 = jnp.broadcast_to(scenario.x0[:, None], (n, n_seeds))
+    acc0 = jnp.zeros((weights.shape[0], n, n_seeds))
+    tot0 = None if covering is not None else jnp.zeros(n_seeds)
+    carry = (x0, est.init(x0_hat, n_seeds), acc0, tot0)
+    cut = full * T
+    split = (t[:cut].reshape(full, T), u_all[:cut].reshape(full, T, -1),
+             weights[:, :cut].T.reshape(full, T, -1))
+    carry, _ = jax.lax.scan(body, carry, (jnp.arange(full), *split))
+    if rest:
+        carry = block(carry, cut, rest, block_keys(key, rest), t[cut:], u_all[cut:],
+                      weights[:, cut:].T)
+    _, _, acc, tot = carry
+    l2 = jnp.transpose(jnp.sqrt(acc), (2, 0, 1))  # (S, W, n)
+    if covering is None:
+        return l2, ~jnp.isfinite(tot)
+    return l2, ~jnp.all(jnp.isfinite(l2[:, covering]), axis=-1)
+
+
+def fused_errors(estimator: str, scenario, chunk: int, windows, *, study=None, x0_hat=None,
+                 **options):
+    """The estimator ``estimator`` (a ``FUSED_BUILDERS`` entry) compiled into one pass with the
+    truth: returns (run, extra, compile seconds), ``run(ids)`` -> (l2 (k, W, n), diverged (k,))
+    numpy for at most ``chunk`` seed ids (padded with the last one).
+
+    Each block of ``simulate.NOISE_BLOCK`` steps draws its noise, then every step advances the
+    truth (``simulate.euler_step``: the same operations as ``simulate``), runs the estimator's
+    seeds-last step on its output and adds the step's squared errors, weighted as in
+    ``metrics.window_weights``, to per-seed sums: no (S, N+1, .) array is ever held, and the
+    numbers are those of simulate + estimator + ``metrics.window_errors`` up to the order of the
+    additions of the sums.
+    """
+    from jaxobs.estimators.base import check_x0
+    from jaxobs.metrics import window_weights
+    from jaxobs.parallel import shard_seeds
+    from jaxobs.random import seed_key
+    from jaxobs.simulate import noise_maps
+
+    u = scenario.inputs()
+    est, use_input, extra = FUSED_BUILDERS[estimator](scenario, u, study=study, **options)
+    x0 = check_x0(est, np.zeros(est.n_states) if x0_hat is None else x0_hat)
+    w = window_weights(np.asarray(scenario.times), windows)
+    covering = next((i for i in range(w.shape[0]) if np.all(w[i] > 0)), None)
+    maps = noise_maps(scenario)
+    u_arg = u if use_input else None
+    fn = eqx.filter_jit(_fused_pass)
+    key0 = shard_seeds(seed_key(np.zeros(chunk, dtype=np.int64)))
+    c0 = time.perf_counter()
+    compiled = fn.lower(scenario, key0, maps, est, x0, u_arg, w, covering).compile()
+    seconds = time.perf_counter() - c0
+
+    def run(ids):
+        ids = np.asarray(ids, dtype=np.int64)
+        k = len(ids)
+        if k > chunk:
+            raise JaxobsError(f"ids: at most {chunk} seeds per call, got {k}")
+        padded = np.concatenate([ids, np.full(chunk - k, ids[-1])])
+        l2, bad = jax.block_until_ready(
+            compiled(scenario, shard_seeds(seed_key(padded)), maps, est, x0, u_arg, w, covering))
+        return np.asarray(l2)[:k], np.asarray(bad)[:k]
+
+    return run, extra, seconds
 
 
 #: a rough cost for the time estimate of ``check_size`` (the EKF's streamed run, truth
@@ -383,6 +539,7 @@ def montecarlo(
     progress: Callable[[int, int], None] | None = None,
     per_seed: bool = False,
     trajectories=(),
+    fuse: bool = True,
     **options,
 ) -> dict[str, Any]:
     """Simulate ``seeds`` seeds, run ``estimator`` on them, and summarize: the JSON fields.
@@ -393,7 +550,9 @@ def montecarlo(
     ``chunk`` at a time (``seed_errors``: memory bounded by the chunk, whatever the seed count;
     the numbers do not depend on it). Returns {estimator, seeds, dt, t_final, noise, noise_maps,
     generator, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
-    wall_seconds, ns_per_seed_step (estimator time only, compilation excluded), ...}; with
+    wall_seconds, ns_per_seed_step (estimator time only, compilation excluded; for a fused run,
+    ``fuse`` and ``fusable``, the one pass of truth, estimator and errors: "pass_seconds", with
+    estimator_seconds None), ...}; with
     ``per_seed`` also "per_seed": {seeds (S,), windows [labels], errors (S, W, n), diverged (S,)}
     (numpy, not JSON), and with ``trajectories`` (seed ids) "trajectories" from ``seed_errors``.
     """
@@ -422,13 +581,14 @@ def montecarlo(
     mine = process_chunks(n_chunks)  # all chunks in one process (parallel module docstring)
     run = seed_errors(estimator, scenario, np.arange(int(seeds)), windows, design=design,
                       chunk=chunk, progress=progress, trajectories=trajectories,
-                      chunk_ids=mine, **options)
+                      chunk_ids=mine, fuse=fuse, **options)
     n = scenario.system.n_states
     errors = gather_chunks(run["errors"], n_chunks, (len(windows), n))
     diverged = gather_chunks(run["diverged"], n_chunks, dtype=bool)
     out_windows = {lab: seed_statistics(errors[:, i], diverged).to_json()
                    for i, lab in enumerate(labels)}
     est_s = run["estimator_seconds"]
+    timed = est_s if est_s is not None else run["pass_seconds"]
     result = {
         "estimator": estimator,
         "seeds": int(seeds),
@@ -442,8 +602,9 @@ def montecarlo(
         "diverged": int(diverged.sum()),
         "diverged_seeds": np.flatnonzero(diverged).tolist(),
         "wall_seconds": time.perf_counter() - w0,
-        "ns_per_seed_step": est_s / (max(run["seeds_run"], 1) * n_steps) * 1e9,
+        "ns_per_seed_step": timed / (max(run["seeds_run"], 1) * n_steps) * 1e9,
         "estimator_seconds": est_s,
+        "pass_seconds": run["pass_seconds"],
         "compile_seconds": run["compile_seconds"],
         "simulate_seconds": run["simulate_seconds"],
         "metrics_seconds": run["metrics_seconds"],
@@ -463,11 +624,11 @@ def montecarlo(
 # ------------------------------------------------------------------ UKF, iterated EKF, MHE
 
 
-def _filter_prepare(form: str):
-    """UKF / iterated EKF entries: the EKF's noise statistics, their seeds-last layouts."""
+def _filter_build(form: str):
+    """UKF / iterated EKF builders (``_ekf_build``): the EKF's noise statistics, their seeds-last
+    layouts."""
 
-    def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                iterations: int = 2, x0_hat=None, P0=None, **unused):
+    def build(scenario, u, *, study=None, iterations: int = 2, P0=None, **unused):
         from jaxobs.estimators import iekf as IE
         from jaxobs.estimators import ukf as UK
 
@@ -479,14 +640,12 @@ def _filter_prepare(form: str):
         else:
             est = IE.iekf_seeds_last(scenario.system, cfg, iterations)
             settings = {"form": "iekf", "iterations": iterations}
-        run, comp = compiled_runner(est, t, u if cfg.use_input else None, chunk,
-                                    scenario.system.n_outputs, x0_hat)
         extra = {"filter": {**settings, "Q_per_step": (cfg.Q * cfg.dt).tolist(),
                             "R": cfg.R.tolist(), "P0": cfg.P0.tolist()},
-                 "compile_seconds": comp, **fallback_extra(est)}
-        return Prepared(lambda y: (t, run(y)), extra)
+                 **fallback_extra(est)}
+        return est, cfg.use_input, extra
 
-    return prepare
+    return build
 
 
 def mhe_config_for(study=None, *, mhe_dt: float = 0.05, horizon: int | None = None, **kw):
@@ -570,9 +729,16 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
     return Prepared(run, extra)
 
 
-register_estimator("ukf", _filter_prepare("ukf"),
+register_estimator("ukf", _prepare_of(_filter_build("ukf")),
                    description="unscented Kalman filter (additive noise), the EKF's statistics")
-register_estimator("iekf", _filter_prepare("iekf"),
+register_estimator("iekf", _prepare_of(_filter_build("iekf")),
                    description="iterated EKF (Gauss-Newton update), the EKF's statistics")
 register_estimator("mhe", _mhe_prepare,
                    description="moving horizon estimation, batched Gauss-Newton windows")
+
+#: estimators whose seeds-last step runs inside the truth's scan (``fused_errors``): name ->
+#: builder (scenario, u, *, study, **options) -> (est, uses_input, extra)
+FUSED_BUILDERS: dict[str, Callable] = {
+    "ekf": _ekf_build("ekf"), "ekf-cd": _ekf_build("ekf-cd"),
+    "ukf": _filter_build("ukf"), "iekf": _filter_build("iekf"),
+}

@@ -171,3 +171,17 @@ def test_streamed_errors_on_an_estimator_with_a_coarser_grid():
                         np.concatenate([y, np.zeros_like(y)], axis=-1), windows=((0.0, 1.0),))
     np.testing.assert_allclose(res["per_seed"]["errors"][:, 0], ref["per_seed"]["0-1"],
                                rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("windows", [None, ((0.1, 0.3),)])  # covering window or not
+def test_fused_pass_gives_the_numbers_of_simulate_estimate_and_metrics(windows):
+    kw = dict(seeds=3, t_final=0.3, chunk=2, per_seed=True, windows=windows)
+    a = MC.montecarlo("ekf", fuse=True, **kw)
+    b = MC.montecarlo("ekf", fuse=False, **kw)
+    assert a["fused"] and "fused" not in b and a["estimator_seconds"] is None
+    assert a["pass_seconds"] > 0 and b["pass_seconds"] is None
+    np.testing.assert_allclose(a["per_seed"]["errors"], b["per_seed"]["errors"], rtol=1e-12,
+                               atol=0)
+    np.testing.assert_array_equal(a["per_seed"]["diverged"], b["per_seed"]["diverged"])
+    assert MC.fusable("ekf", paper_scenario()) and not MC.fusable("nlpv", paper_scenario())
+    assert not MC.fusable("ekf", paper_scenario(), trajectories=[0])
