@@ -17,7 +17,7 @@ the JSON all included) and prints, as medians:
   command's S x N seed-steps (ns per seed-step times seed-steps), and the ratio of the command's
   wall time to it (target <= 0.2).
 
-    python benchmarks/montecarlo.py [--seeds 4000] [--t-final 15] [--repeats 3]
+    python benchmarks/montecarlo.py [--seeds 4000] [--t-final 15] [--repeats 3] [--no-fuse]
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ from jaxobs.estimators.base import run_batched
 from jaxobs.simulate import paper_scenario, simulate
 
 
-def command_runs(seeds: int, t_final: float, repeats: int) -> list[tuple[float, dict]]:
+def command_runs(seeds: int, t_final: float, repeats: int,
+                 extra: tuple = ()) -> list[tuple[float, dict]]:
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     runs = []
@@ -49,7 +50,8 @@ def command_runs(seeds: int, t_final: float, repeats: int) -> list[tuple[float, 
         for _ in range(repeats):
             w0 = time.perf_counter()
             subprocess.run([sys.executable, "-m", "jaxobs", "montecarlo", "--estimator", "ekf",
-                            "--seeds", str(seeds), "--t-final", str(t_final), "--out", str(out)],
+                            "--seeds", str(seeds), "--t-final", str(t_final), "--out", str(out),
+                            *extra],
                            check=True, env=env, stdout=subprocess.DEVNULL)
             runs.append((time.perf_counter() - w0, json.loads(out.read_text())))
     return runs
@@ -94,11 +96,14 @@ def main() -> None:
     ap.add_argument("--t-final", type=float, default=15.0)
     ap.add_argument("--baseline-steps", type=int, default=1500)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-fuse", action="store_true",
+                    help="run the command with --no-fuse (three timed steps per chunk)")
     args = ap.parse_args()
     load = os.getloadavg()[0]
     print(f"jax {jax.__version__}, {jax.devices()[0].platform}, {os.cpu_count()} cpus, "
           f"load average {load:.2f}")
-    runs = command_runs(args.seeds, args.t_final, args.repeats)
+    runs = command_runs(args.seeds, args.t_final, args.repeats,
+                        ("--no-fuse",) if args.no_fuse else ())
     wall = float(np.median([w for w, _ in runs]))
     med = {k: (float(np.median([r[k] for _, r in runs])) if runs[0][1].get(k) is not None
                else None)

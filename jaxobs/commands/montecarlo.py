@@ -13,7 +13,9 @@ Without --design, nlpv runs the default design solved for the run's noise maps
 (``jaxobs.study.montecarlo.default_design``; about 20 s). A --design file is re-verified on this
 run's truth; an unverified one, or one solved for other noise maps or another system, is refused
 unless --allow-unverified-design (recorded in the JSON).
-Seeds are streamed a chunk at a time (memory bounded by --chunk whatever --seeds);
+Seeds are streamed a chunk at a time (memory bounded by --chunk whatever --seeds): for ekf,
+ekf-cd, ukf and iekf on paper noise, truth, estimator and errors in one pass over time
+(--no-fuse: three steps, each timed in the JSON);
 --save-per-seed writes the per-seed errors (.npz: seeds, windows, errors (S, W, n), diverged)
 whole or not at all. With --coordinator/--num-processes/--process-id (or a cluster's environment)
 the seeds are shared among processes and process 0 writes (docs/distributed.md).
@@ -67,6 +69,10 @@ def add_arguments(p):
     p.add_argument("--save-per-seed", default=None, metavar="FILE",
                    help="also write the per-seed errors to this .npz (seeds, windows, errors "
                         "(S, W, n), diverged)")
+    p.add_argument("--no-fuse", action="store_true",
+                   help="simulate, estimate and compute the errors as three steps per chunk "
+                        "(the JSON then times each) instead of one fused pass (ekf, ekf-cd, ukf, "
+                        "iekf on paper noise); the numbers agree to rounding")
     p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="run as one of several processes (jax.distributed): the address of "
                         "process 0; with --num-processes and --process-id. Without them a "
@@ -194,7 +200,7 @@ def run(args) -> int:
         options["allow_unverified"] = args.allow_unverified_design
     result = montecarlo(args.estimator, seeds=args.seeds, scenario=scenario, design=design,
                         chunk=args.chunk, progress=_Progress(args.estimator, interactive),
-                        per_seed=per_seed_out is not None, **options)
+                        per_seed=per_seed_out is not None, fuse=not args.no_fuse, **options)
     if not writer:  # process 0 writes the results of all processes
         return 0
     if per_seed_out is not None:

@@ -392,45 +392,43 @@ def _fused_pass(scenario, key, maps, est, x0_hat, u, weights, covering):
     n, q = sys.n_states, sys.n_noises
     n1 = scenario.n_steps + 1
     T = min(NOISE_BLOCK, n1)
-    full, rest = divmod(n1, T)
-    t, u_all = scenario.times, scenario.inputs()
+    blocks = -(-n1 // T)
+    pad = blocks * T - n1  # steps past the end in the last block: run, never counted
+    t = scenario.times
+    t = jnp.concatenate([t, t[-1] + scenario.dt * jnp.arange(1, pad + 1)])
+    u_all = scenario.inputs()
+    u_all = jnp.concatenate([u_all, jnp.broadcast_to(u_all[-1:], (pad, u_all.shape[1]))])
+    weights = jnp.concatenate([jnp.asarray(weights), jnp.zeros((weights.shape[0], pad))], axis=1)
+    valid = jnp.arange(blocks * T) < n1
     truth = euler_step(scenario, maps, n_seeds)
     n_pairs = -(-q // 2)
-    weights = jnp.asarray(weights)
 
     def step(carry, inp):
         x, state, acc, tot = carry
-        zp, tk, uk, wk = inp
+        zp, tk, uk, wk, ok = inp
         x_next, y = truth(x, zp, uk)
         state, out = est.step(state, Observation(tk, y, None if u is None else uk))
         e2 = (x - out.x_hat) ** 2  # (n, S)
-        acc = acc + wk[:, None, None] * e2[None]
+        acc = jnp.where(ok, acc + wk[:, None, None] * e2[None], acc)
         if tot is not None:
-            tot = tot + jnp.sum(e2, axis=0)
+            tot = jnp.where(ok, tot + jnp.sum(e2, axis=0), tot)
         return (x_next, state, acc, tot), None
-
-    def block(carry, start, m, tiled, tb, ub, wb):
-        pairs = [zp.reshape(m, n_seeds) for zp in block_pairs(tiled, start, n_pairs)]
-        carry, _ = jax.lax.scan(step, carry, (pairs, tb, ub, wb))
-        return carry
 
     tiled = block_keys(key, T)
 
     def body(carry, inp):
-        b, tb, ub, wb = inp
-        return block(carry, b * T, T, tiled, tb, ub, wb), None
+        b, tb, ub, wb, vb = inp
+        pairs = [zp.reshape(T, n_seeds) for zp in block_pairs(tiled, b * T, n_pairs)]
+        carry, _ = jax.lax.scan(step, carry, (pairs, tb, ub, wb, vb))
+        return carry, None
 
     x0 = jnp.broadcast_to(scenario.x0[:, None], (n, n_seeds))
     acc0 = jnp.zeros((weights.shape[0], n, n_seeds))
     tot0 = None if covering is not None else jnp.zeros(n_seeds)
     carry = (x0, est.init(x0_hat, n_seeds), acc0, tot0)
-    cut = full * T
-    split = (t[:cut].reshape(full, T), u_all[:cut].reshape(full, T, -1),
-             weights[:, :cut].T.reshape(full, T, -1))
-    carry, _ = jax.lax.scan(body, carry, (jnp.arange(full), *split))
-    if rest:
-        carry = block(carry, cut, rest, block_keys(key, rest), t[cut:], u_all[cut:],
-                      weights[:, cut:].T)
+    split = (t.reshape(blocks, T), u_all.reshape(blocks, T, -1),
+             weights.T.reshape(blocks, T, -1), valid.reshape(blocks, T))
+    carry, _ = jax.lax.scan(body, carry, (jnp.arange(blocks), *split))
     _, _, acc, tot = carry
     l2 = jnp.transpose(jnp.sqrt(acc), (2, 0, 1))  # (S, W, n)
     if covering is None:
