@@ -169,7 +169,7 @@ def _ekf_build(form: str):
 
 def _prepare_of(build: Callable):
     """A registry ``prepare`` from a seeds-last builder: the estimator compiled for ``chunk``
-    seeds (``compiled_runner``)."""
+    seeds (``compiled_runner``); ``prepare.build`` is the builder (``fusable``)."""
     def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK, x0_hat=None,
                 **options):
         est, use_input, extra = build(scenario, u, study=study, **options)
@@ -177,6 +177,7 @@ def _prepare_of(build: Callable):
                                     scenario.system.n_outputs, x0_hat)
         return Prepared(lambda y: (t, run(y)), {**extra, "compile_seconds": comp})
 
+    prepare.build = build
     return prepare
 
 
@@ -375,9 +376,12 @@ def _seed_errors_fused(estimator, scenario, seed_ids, windows, chunk, progress, 
 
 def fusable(estimator: str, scenario, trajectories=()) -> bool:
     """Whether ``seed_errors`` runs ``estimator`` in one pass with the truth (``fused_errors``):
-    a ``FUSED_BUILDERS`` entry, the paper convention with Philox noise, no trajectories kept."""
-    return (estimator in FUSED_BUILDERS and scenario.noise == "paper"
-            and scenario.generator == "philox" and not tuple(trajectories))
+    a registered entry built from a seeds-last builder (ekf, ekf-cd, ukf, iekf, unless
+    replaced), the paper convention with Philox noise, no trajectories kept."""
+    entry = ESTIMATORS.get(estimator)
+    return (entry is not None and getattr(entry.prepare, "build", None) is not None
+            and scenario.noise == "paper" and scenario.generator == "philox"
+            and not tuple(trajectories))
 
 
 def _fused_pass(scenario, key, maps, est, x0_hat, u, weights, covering):
@@ -438,9 +442,9 @@ def _fused_pass(scenario, key, maps, est, x0_hat, u, weights, covering):
 
 def fused_errors(estimator: str, scenario, chunk: int, windows, *, study=None, x0_hat=None,
                  **options):
-    """The estimator ``estimator`` (a ``FUSED_BUILDERS`` entry) compiled into one pass with the
-    truth: returns (run, extra, compile seconds), ``run(ids)`` -> (l2 (k, W, n), diverged (k,))
-    numpy for at most ``chunk`` seed ids (padded with the last one).
+    """The estimator ``estimator`` (a ``fusable`` entry) compiled into one pass with the truth:
+    returns (run, extra, compile seconds), ``run(ids)`` -> (l2 (k, W, n), diverged (k,)) numpy
+    for at most ``chunk`` seed ids (padded with the last one).
 
     Each block of ``simulate.NOISE_BLOCK`` steps draws its noise, then every step advances the
     truth (``simulate.euler_step``: the same operations as ``simulate``), runs the estimator's
@@ -456,7 +460,8 @@ def fused_errors(estimator: str, scenario, chunk: int, windows, *, study=None, x
     from jaxobs.simulate import noise_maps
 
     u = scenario.inputs()
-    est, use_input, extra = FUSED_BUILDERS[estimator](scenario, u, study=study, **options)
+    build = ESTIMATORS[estimator].prepare.build
+    est, use_input, extra = build(scenario, u, study=study, **options)
     x0 = check_x0(est, np.zeros(est.n_states) if x0_hat is None else x0_hat)
     w = window_weights(np.asarray(scenario.times), windows)
     covering = next((i for i in range(w.shape[0]) if np.all(w[i] > 0)), None)
@@ -733,10 +738,3 @@ register_estimator("iekf", _prepare_of(_filter_build("iekf")),
                    description="iterated EKF (Gauss-Newton update), the EKF's statistics")
 register_estimator("mhe", _mhe_prepare,
                    description="moving horizon estimation, batched Gauss-Newton windows")
-
-#: estimators whose seeds-last step runs inside the truth's scan (``fused_errors``): name ->
-#: builder (scenario, u, *, study, **options) -> (est, uses_input, extra)
-FUSED_BUILDERS: dict[str, Callable] = {
-    "ekf": _ekf_build("ekf"), "ekf-cd": _ekf_build("ekf-cd"),
-    "ukf": _filter_build("ukf"), "iekf": _filter_build("iekf"),
-}

@@ -185,3 +185,10 @@ def test_fused_pass_gives_the_numbers_of_simulate_estimate_and_metrics(windows):
     np.testing.assert_array_equal(a["per_seed"]["diverged"], b["per_seed"]["diverged"])
     assert MC.fusable("ekf", paper_scenario()) and not MC.fusable("nlpv", paper_scenario())
     assert not MC.fusable("ekf", paper_scenario(), trajectories=[0])
+    assert not MC.fusable("ekf", paper_scenario(generator="threefry"))
+    builtin = MC.ESTIMATORS["ekf"]
+    MC.register_estimator("ekf", lambda *a, **k: None)  # a user's replacement is never fused
+    try:
+        assert not MC.fusable("ekf", paper_scenario())
+    finally:
+        MC.ESTIMATORS["ekf"] = builtin
