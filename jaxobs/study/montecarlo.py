@@ -17,6 +17,11 @@ The built-in entries run the seeds-last fast path (``_batching.run.run_seeds_las
 padded to the same size so one compilation serves all, and each seed's numbers do not depend on
 the chunking. Divergence (a seed whose estimate holds NaN or inf) is counted by
 ``metrics.error_summary`` and reported, never averaged in.
+
+``montecarlo`` (``seed_errors``) runs ekf, ekf-cd, ukf and iekf on the paper convention's
+Philox truth as one fused pass per chunk (``fused_errors``: truth, the seeds-last step and the
+window errors in one scan over time, no trajectory held); ``fuse=False`` gives the three
+separately timed steps, with the same numbers up to the order of the error sums' additions.
 """
 
 from __future__ import annotations
