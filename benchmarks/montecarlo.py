@@ -8,10 +8,10 @@ the JSON all included) and prints, as medians:
   command runs the EKF fused with the truth and the errors (one pass per chunk,
   ``study.montecarlo.fused_errors``), so its JSON has no estimator time of its own
   (``estimator_seconds`` is null, ``pass_seconds`` is the pass): the estimator's own time is
-  measured here, in this process, as the command runs it unfused (``compiled_runner``: the
-  seeds-last EKF compiled for the command's chunk) on --baseline-steps steps of simulated
-  measurements, scaled to the command's seed-steps; a JSON that has ``estimator_seconds`` (an
-  unfused run) is used as it is;
+  measured here, in this process, right after each command (the same load), as the command
+  runs it unfused (``compiled_runner``: the seeds-last EKF compiled for the command's chunk) on
+  --baseline-steps steps of simulated measurements, scaled to the command's seed-steps; a JSON
+  that has ``estimator_seconds`` (an unfused run) is used as it is;
 - a plain ``vmap`` of the per-seed EKF (``base.run_batched``, the usual way to batch a JAX filter)
   over the same S seeds, timed on the first ``--baseline-steps`` steps and scaled to the
   command's S x N seed-steps (ns per seed-step times seed-steps), and the ratio of the command's
@@ -102,18 +102,22 @@ def main() -> None:
     load = os.getloadavg()[0]
     print(f"jax {jax.__version__}, {jax.devices()[0].platform}, {os.cpu_count()} cpus, "
           f"load average {load:.2f}")
-    runs = command_runs(args.seeds, args.t_final, args.repeats,
-                        ("--no-fuse",) if args.no_fuse else ())
+    base_steps = min(args.baseline_steps, round(args.t_final / 1e-3))
+    runs, est_runs = [], []
+    for _ in range(args.repeats):  # the estimator alone right after each command: same load
+        runs += command_runs(args.seeds, args.t_final, 1, ("--no-fuse",) if args.no_fuse else ())
+        if runs[-1][1].get("estimator_seconds") is None:
+            est_runs.append(estimator_ns(args.seeds, runs[-1][1]["chunk"], base_steps, 1))
     wall = float(np.median([w for w, _ in runs]))
     med = {k: (float(np.median([r[k] for _, r in runs])) if runs[0][1].get(k) is not None
                else None)
            for k in ("wall_seconds", "estimator_seconds", "compile_seconds", "simulate_seconds",
                      "metrics_seconds", "pass_seconds")}
     seed_steps = args.seeds * round(args.t_final / 1e-3)
-    base_steps = min(args.baseline_steps, round(args.t_final / 1e-3))
     if med["estimator_seconds"] is None:  # fused: the estimator alone, measured here
-        est_ns = estimator_ns(args.seeds, runs[0][1]["chunk"], base_steps, args.repeats)
-        est_s, est_how = est_ns * seed_steps * 1e-9, f"measured here, {base_steps} steps scaled"
+        est_s = float(np.median(est_runs)) * seed_steps * 1e-9
+        est_how = (f"measured here after each command, {base_steps} steps scaled: "
+                   + ", ".join(f"{v * seed_steps * 1e-9:.1f}" for v in est_runs) + " s")
     else:
         est_s, est_how = med["estimator_seconds"], "the JSON's estimator_seconds"
     plain_ns = plain_vmap_ns(args.seeds, base_steps, args.repeats)
