@@ -25,7 +25,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_batching import custom_vmap
 from jaxtyping import Array
+
+from jaxobs.estimators._batching.fusion import staged
 
 # ---------------------------------------------------------------------------------------------
 # small dense linear algebra, written as broadcast-and-sum / unrolled entries (fast under vmap)
@@ -45,77 +48,101 @@ def tr(a):
     return jnp.swapaxes(a, -1, -2)
 
 
-def _chol(a):
-    """Lower Cholesky factor of a (..., n, n), entries unrolled for a small static n."""
+def entries(a):
+    """The entries of a (..., n, n) as nested lists [i][j] of (...) arrays."""
     n = a.shape[-1]
+    return [[a[..., i, j] for j in range(n)] for i in range(n)]
+
+
+def stack_entries(rows):
+    """Nested lists [i][j] of (...) arrays -> (..., n, m)."""
+    return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
+
+
+def chol_entries(a):
+    """Lower Cholesky factor of the entries a[i][j] (n x n): (L[i][j] for j <= i, 1 / L[i][i])."""
+    n = len(a)
     L = [[None] * n for _ in range(n)]
+    inv = [None] * n
     for j in range(n):
-        s = a[..., j, j]
+        s = a[j][j]
         for k in range(j):
-            s = s - L[j][k] ** 2
+            s = s - L[j][k] * L[j][k]
         L[j][j] = jnp.sqrt(s)
-        inv = 1.0 / L[j][j]
+        inv[j] = 1.0 / L[j][j]
         for i in range(j + 1, n):
-            s = a[..., i, j]
+            s = a[i][j]
             for k in range(j):
                 s = s - L[i][k] * L[j][k]
-            L[i][j] = s * inv
-    zero = jnp.zeros_like(a[..., 0, 0])
-    return jnp.stack(
-        [jnp.stack([L[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2
-    )
+            L[i][j] = s * inv[j]
+    return L, inv
 
 
-def _cho_solve(L, b):
-    """Solve (L L^T) x = b for b (..., n) or (..., n, m); L from ``_chol``."""
-    vec = b.ndim == L.ndim - 1
-    if vec:
-        b = b[..., None]
-    n = L.shape[-1]
-    y = [None] * n
-    for i in range(n):
-        s = b[..., i, :]
+def forward_entries(L, inv, b):
+    """L^-1 b for the factor of ``chol_entries`` and b a list of n entries."""
+    y = []
+    for i in range(len(b)):
+        s = b[i]
         for k in range(i):
-            s = s - L[..., i, k, None] * y[k]
-        y[i] = s / L[..., i, i, None]
+            s = s - L[i][k] * y[k]
+        y.append(s * inv[i])
+    return y
+
+
+def backward_entries(L, inv, y):
+    """L^-T y for the factor of ``chol_entries`` and y a list of n entries."""
+    n = len(y)
     x = [None] * n
     for i in reversed(range(n)):
         s = y[i]
         for k in range(i + 1, n):
-            s = s - L[..., k, i, None] * x[k]
-        x[i] = s / L[..., i, i, None]
-    out = jnp.stack(x, axis=-2)
-    return out[..., 0] if vec else out
+            s = s - L[k][i] * x[k]
+        x[i] = s * inv[i]
+    return x
 
 
 def block_tridiag_solve(diag, off, rhs):
-    """Solve H x = rhs for symmetric block-tridiagonal H.
+    """Solve H x = rhs for symmetric positive definite block-tridiagonal H.
 
     diag (K, n, n) the diagonal blocks, off (K-1, n, n) the blocks H[i, i+1], rhs (K, n).
-    A block-Cholesky forward sweep and a back substitution: O(K n^3).
+    The block Cholesky factor H = L L^T (L_i L_i^T = S_i the Schur complements,
+    L[i+1, i] = M_i^T with M_i = L_i^-1 H[i, i+1], S_{i+1} = H[i+1, i+1] - M_i^T M_i) and the
+    forward sweep w_i = L_i^-1 (rhs_i - M_{i-1}^T w_{i-1}) in one scan, the back substitution
+    x_i = L_i^-T (w_i - M_i x_{i+1}) in a second: O(K n^3), the small matrices as entries
+    (fast under vmap).
     """
+    n = rhs.shape[-1]
 
     def fwd(carry, inp):
-        S_prev, c_prev = carry
-        D, B_prev, b = inp
-        L = _chol(S_prev)
-        X = _cho_solve(L, B_prev)
-        yv = _cho_solve(L, c_prev)
-        S = D - mm(tr(B_prev), X)
-        c = b - mv(tr(B_prev), yv)
-        return (S, c), (L, c_prev)
+        S, b = carry
+        D_next, B, b_next = inp
+        L, inv = chol_entries(entries(S))
+        w = forward_entries(L, inv, [b[..., i] for i in range(n)])
+        Be = entries(B)
+        M = [forward_entries(L, inv, [Be[i][j] for i in range(n)]) for j in range(n)]  # M[:, j]
+        S_next = [[D_next[..., i, j] - sum(M[i][k] * M[j][k] for k in range(n))
+                   for j in range(n)] for i in range(n)]
+        b_next = [b_next[..., j] - sum(M[j][k] * w[k] for k in range(n)) for j in range(n)]
+        zero = jnp.zeros_like(inv[0])
+        L_full = [[L[i][j] if j <= i else zero for j in range(n)] for i in range(n)]
+        out = (stack_entries(L_full), jnp.stack(inv, -1), jnp.stack(w, -1),
+               stack_entries([[M[j][i] for j in range(n)] for i in range(n)]))
+        return (stack_entries(S_next), jnp.stack(b_next, -1)), out
 
-    (S_last, c_last), (Ls, cs) = jax.lax.scan(
-        fwd, (diag[0], rhs[0]), (diag[1:], off, rhs[1:]), unroll=1
-    )
-    x_last = _cho_solve(_chol(S_last), c_last)
+    (S_last, b_last), (Ls, invs, ws, Ms) = jax.lax.scan(
+        fwd, (diag[0], rhs[0]), (diag[1:], off, rhs[1:]))
+    L, inv = chol_entries(entries(S_last))
+    w = forward_entries(L, inv, [b_last[..., i] for i in range(n)])
+    x_last = jnp.stack(backward_entries(L, inv, w), -1)
 
     def bwd(x_next, inp):
-        L, c, B = inp
-        x = _cho_solve(L, c - mv(B, x_next))
+        L, inv, w, M = inp
+        Me = entries(M)
+        r = [w[..., i] - sum(Me[i][j] * x_next[..., j] for j in range(n)) for i in range(n)]
+        x = jnp.stack(backward_entries(entries(L), [inv[..., i] for i in range(n)], r), -1)
         return x, x
 
-    _, xs = jax.lax.scan(bwd, x_last, (Ls, cs, off), reverse=True, unroll=1)
+    _, xs = jax.lax.scan(bwd, x_last, (Ls, invs, ws, Ms), reverse=True)
     return jnp.concatenate([xs, x_last[None]], axis=0)
 
 
@@ -211,13 +238,90 @@ def residuals(model: Model, z, d: WindowData):
     return r0, rw, rv
 
 
+def _point(transition, jacobian: bool):
+    def point(x, u):
+        return _value_and_jac(lambda xx: transition(xx, u), x) if jacobian else transition(x, u)
+
+    return point
+
+
+def transition_nodes(model: Model, x, u, jacobian: bool = False):
+    """F at the nodes x (P, n), u (P, s): F (P, n), with ``jacobian`` also dF/dx (P, n, n).
+
+    Under ``vmap`` (the seeds) on the CPU backend the batch of points is evaluated seeds-last
+    through the fusion plan of ``_batching.fusion.staged`` (each transcendental once per point,
+    float64 sin and cos vectorized, products as sums): about half the time of the vmapped
+    forward-mode Jacobian. Same values up to the last ulp or two of sin and cos. Derivatives
+    (``jvp``, ``grad``) are those of the plain vmapped evaluation.
+    """
+    point = _point(model.transition, jacobian)
+
+    def plain(x, u):
+        return jax.vmap(point)(x, u)
+
+    fast = custom_vmap(plain)
+
+    @fast.def_vmap
+    def nodes_batched(axis_size, in_batched, x, u):
+        x = x if in_batched[0] else jnp.broadcast_to(x, (axis_size,) + x.shape)
+        u = u if in_batched[1] else jnp.broadcast_to(u, (axis_size,) + u.shape)
+        lead, n, s = x.shape[:-1], x.shape[-1], u.shape[-1]
+        q = int(np.prod(lead))
+        xs, us = x.reshape(q, n).T, u.reshape(q, s).T
+        fn = jax.vmap(point, in_axes=(1, 1), out_axes=-1)
+        if jax.default_backend() == "cpu":
+            fn = staged(fn, jax.ShapeDtypeStruct(xs.shape, xs.dtype),
+                        jax.ShapeDtypeStruct(us.shape, us.dtype))
+        out = jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0).reshape(lead + a.shape[:-1]),
+                           fn(xs, us))
+        return out, jax.tree.map(lambda _: True, out)
+
+    @jax.custom_jvp
+    def nodes(x, u):
+        return fast(x, u)
+
+    @nodes.defjvp
+    def nodes_jvp(primals, tangents):  # derivatives (implicit gradient) by the plain path
+        return jax.jvp(plain, primals, tangents)
+
+    return nodes(x, u)
+
+
+def _quad(W, r):
+    """[sum_j W[i][j] r[j]]_i for entries W (n x n) and r (n)."""
+    n = len(r)
+    return [sum(W[i][j] * r[j] for j in range(n)) for i in range(n)]
+
+
+def _output_rows(C: np.ndarray, z: list):
+    """C z for the constant C (p, n) and the entries z (n): structural zeros skipped."""
+    rows = []
+    for a in range(C.shape[0]):
+        terms = [z[j] if C[a, j] == 1.0 else C[a, j] * z[j] for j in range(C.shape[1])
+                 if C[a, j] != 0.0]
+        rows.append(sum(terms[1:], terms[0]) if terms else jnp.zeros_like(z[0]))
+    return rows
+
+
+def _cost_terms(model: Model, z, fz, d: WindowData):
+    """The residual entries and their weighted copies (lists over the state / output entries)."""
+    n = z.shape[-1]
+    zi = [z[:, i] for i in range(n)]
+    r0 = [zi[i][0] - d.x_bar[i] for i in range(n)]
+    rw = [zi[i][1:] - fz[:, i] for i in range(n)]
+    rv = [d.y[:, a] - h for a, h in enumerate(_output_rows(model.output_matrix, zi))]
+    Wr0 = _quad(entries(d.prior_weight), r0)
+    Wrw = _quad(entries(d.process_weight), rw)
+    Wrv = [d.mask * w for w in _quad(entries(d.measurement_weight), rv)]
+    cost = (sum(r0[i] * Wr0[i] for i in range(n)) + jnp.sum(sum(rw[i] * Wrw[i] for i in range(n)))
+            + jnp.sum(sum(rv[a] * Wrv[a] for a in range(len(rv)))))
+    return cost, Wr0, Wrw, Wrv
+
+
 def window_cost(model: Model, z, d: WindowData):
     """J(z) (the module docstring's cost, no factor 1/2)."""
-    r0, rw, rv = residuals(model, z, d)
-    c0 = r0 @ d.prior_weight @ r0
-    cw = jnp.sum(rw * mv(d.process_weight, rw))
-    cv = jnp.sum(d.mask * jnp.sum(rv * mv(d.measurement_weight, rv), axis=-1))
-    return c0 + cw + cv
+    fz = transition_nodes(model, z[:-1], d.u[:-1])
+    return _cost_terms(model, z, fz, d)[0]
 
 
 def _value_and_jac(fun, x):
@@ -238,31 +342,43 @@ class Linearization(NamedTuple):
 
 
 def linearize(model: Model, z, d: WindowData) -> Linearization:
-    """Cost, gradient and Gauss-Newton Hessian (block tridiagonal) of J/2 at z."""
-    K = z.shape[0]
-    fz, A = jax.vmap(lambda x, u: _value_and_jac(lambda xx: model.transition(xx, u), x))(
-        z[:-1], d.u[:-1]
-    )
-    C = jnp.asarray(model.output_matrix)
-    hz = mv(C, z)  # products as broadcast sums: batched tiny dot_generals are slow on CPU
-    r0 = z[0] - d.x_bar
-    rw = z[1:] - fz
-    rv = d.y - hz
-    P, Ww, Wv, m = d.prior_weight, d.process_weight, d.measurement_weight, d.mask
-    Wr0 = mv(P, r0)
-    Wrw = mv(Ww, rw)  # (K-1, n)
-    Wrv = m[:, None] * mv(Wv, rv)  # (K, p)
-    cost = jnp.sum(r0 * Wr0) + jnp.sum(rw * Wrw) + jnp.sum(rv * Wrv)
-    zero_n = jnp.zeros_like(r0)[None]
-    grad = (-mv(tr(C), Wrv) + jnp.concatenate([Wr0[None], Wrw], axis=0)
-            - jnp.concatenate([mv(tr(A), Wrw), zero_n], axis=0))
-    WA = mm(Ww, A)  # (K-1, n, n)
-    zero_nn = jnp.zeros_like(P)[None]
-    diag = (m[:, None, None] * mm(tr(C), mm(Wv, C))
-            + jnp.concatenate([P[None], jnp.broadcast_to(Ww, (K - 1,) + Ww.shape)], axis=0)
-            + jnp.concatenate([mm(tr(A), WA), zero_nn], axis=0))
-    off = -tr(WA)  # H[i, i+1] = -A_i^T Ww
-    return Linearization(cost, grad, diag, off)
+    """Cost, gradient and Gauss-Newton Hessian (block tridiagonal) of J/2 at z.
+
+    The small matrix products are written entry by entry ((K,) arrays per entry; the output
+    matrix C a constant, its zeros skipped): under vmap they fuse into a few loops, where
+    batched (n, n) products and reductions over short axes run slowly on CPU.
+    """
+    K, n = z.shape
+    fz, A = transition_nodes(model, z[:-1], d.u[:-1], jacobian=True)
+    cost, Wr0, Wrw, Wrv = _cost_terms(model, z, fz, d)
+    C = model.output_matrix
+    p = C.shape[0]
+    Ae = entries(A)  # [i][j] (K-1,)
+    Ww, Wv, P = entries(d.process_weight), entries(d.measurement_weight), entries(d.prior_weight)
+    m = d.mask
+    zero1 = jnp.zeros((1,), z.dtype)
+    grad = []
+    for i in range(n):
+        AtWrw = sum(Ae[k][i] * Wrw[k] for k in range(n))
+        g = (jnp.concatenate([Wr0[i][None], Wrw[i]]) - jnp.concatenate([AtWrw, zero1]))
+        for a in range(p):
+            if C[a, i] != 0.0:
+                g = g - C[a, i] * Wrv[a]
+        grad.append(g)
+    WA = [[sum(Ww[i][k] * Ae[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+    diag = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(n):
+            AtWA = sum(Ae[k][i] * WA[k][j] for k in range(n))
+            d_ij = (jnp.concatenate([P[i][j][None], jnp.broadcast_to(Ww[i][j], (K - 1,))])
+                    + jnp.concatenate([AtWA, zero1]))
+            cwc = [C[a, i] * C[b, j] * Wv[a][b] for a in range(p) for b in range(p)
+                   if C[a, i] != 0.0 and C[b, j] != 0.0]
+            if cwc:
+                d_ij = d_ij + m * sum(cwc[1:], cwc[0])
+            diag[i][j] = d_ij
+    off = [[-WA[j][i] for j in range(n)] for i in range(n)]  # H[i, i+1] = -A_i^T Ww
+    return Linearization(cost, jnp.stack(grad, -1), stack_entries(diag), stack_entries(off))
 
 
 def exact_hessian_blocks(model: Model, z, d: WindowData):
