@@ -13,6 +13,7 @@ from jaxobs.estimators._mhe_solvers import (
     block_cholesky_matvec,
     block_cholesky_solve_t,
     block_tridiag_cholesky,
+    block_tridiag_solve,
     linearize,
     window_cost,
 )
@@ -96,3 +97,24 @@ def test_block_cholesky_factor_and_solves_match_dense():
                                L @ w.ravel(), atol=1e-12)
     np.testing.assert_allclose(np.asarray(block_cholesky_solve_t(f, jnp.asarray(w))).ravel(),
                                np.linalg.solve(L.T, w.ravel()), atol=1e-12)
+
+
+def test_batched_window_algebra_matches_window_by_window():
+    """Under vmap the model's Jacobians run seeds-last (``transition_nodes``'s batching rule) and
+    the blocks and steps entry by entry: the same cost, gradient, blocks and Gauss-Newton step as
+    one window at a time (and as a dense solve), and the same derivative of the cost."""
+    _, d = _linear_window()
+    model = Model(lambda x, u: x + 0.1 * jnp.sin(jnp.asarray(A_LIN) @ x) * x[::-1] + u,
+                  np.array([[1.0, 0.0]]))
+    zs = jnp.asarray(np.random.default_rng(1).normal(size=(3, K, N_X)))
+    batched = jax.jit(jax.vmap(lambda z: linearize(model, z, d)))(zs)
+    steps = jax.jit(jax.vmap(block_tridiag_solve))(batched.diag, batched.off, batched.grad)
+    grads = jax.vmap(jax.grad(lambda z: window_cost(model, z, d)))(zs)
+    for b in range(zs.shape[0]):
+        one = linearize(model, zs[b], d)
+        for got, want in zip(jax.tree.map(lambda a, b=b: a[b], batched), one, strict=True):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-13, atol=1e-13)
+        dense = np.linalg.solve(_dense_hessian(one), np.asarray(one.grad).ravel())
+        np.testing.assert_allclose(np.asarray(steps[b]).ravel(), dense, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(grads[b]), 2.0 * np.asarray(one.grad), rtol=1e-12,
+                                   atol=1e-12)
