@@ -28,7 +28,7 @@ import numpy as np
 from jax.custom_batching import custom_vmap
 from jaxtyping import Array
 
-from jaxobs.estimators._batching.fusion import staged
+from jaxobs._fastpath.fusion import staged
 
 # ---------------------------------------------------------------------------------------------
 # small dense linear algebra, written as broadcast-and-sum / unrolled entries (fast under vmap)
@@ -249,7 +249,7 @@ def transition_nodes(model: Model, x, u, jacobian: bool = False):
     """F at the nodes x (P, n), u (P, s): F (P, n), with ``jacobian`` also dF/dx (P, n, n).
 
     Under ``vmap`` (the seeds) on the CPU backend the batch of points is evaluated seeds-last
-    through the fusion plan of ``_batching.fusion.staged`` (each transcendental once per point,
+    through the fusion plan of ``_fastpath.fusion.staged`` (each transcendental once per point,
     float64 sin and cos vectorized, products as sums): about half the time of the vmapped
     forward-mode Jacobian. Same values up to the last ulp or two of sin and cos. Derivatives
     (``jvp``, ``grad``) are those of the plain vmapped evaluation.
