@@ -97,11 +97,33 @@ def check_x0(estimator: Estimator, x0_hat):
     return x0_hat
 
 
+def select_outputs(estimator, outputs):
+    """(estimator, keys): an estimator that computes ``outputs`` (its ``with_outputs`` when it
+    has one, e.g. ``ekf.KalmanFilter``) and the diagnostics keys to keep (None: all)."""
+    if outputs is None:
+        return estimator, None
+    keys = (outputs,) if isinstance(outputs, str) else tuple(outputs)
+    if hasattr(estimator, "with_outputs"):
+        estimator = estimator.with_outputs(keys)
+    return estimator, keys
+
+
+def pick(diagnostics, keys, name: str):
+    """The ``keys`` of a diagnostics dict (all of it for keys None)."""
+    if keys is None:
+        return diagnostics
+    missing = [k for k in keys if not isinstance(diagnostics, dict) or k not in diagnostics]
+    if missing:
+        have = tuple(diagnostics) if isinstance(diagnostics, dict) else ()
+        raise JaxobsError(f"outputs: expected keys of {name}'s diagnostics {have}, got {missing}")
+    return {k: diagnostics[k] for k in keys}
+
+
 @eqx.filter_jit
-def _run(estimator: Estimator, x0_hat, y, u, t):
+def _run(estimator: Estimator, x0_hat, y, u, t, keys=None):
     def body(state, obs):
         state, out = estimator.step(state, obs)
-        return state, out
+        return state, StepOutput(out.x_hat, pick(out.diagnostics, keys, estimator.name))
 
     _, out = jax.lax.scan(body, estimator.init(x0_hat), Observation(t, y, u))
     return EstimateResult(out.x_hat, out.diagnostics)
@@ -113,16 +135,22 @@ def run(
     t: Float[Array, " N1"],
     u: Float[Array, "N1 s"] | None = None,
     x0_hat: Float[Array, " n"] | None = None,
+    *,
+    outputs=None,
 ) -> EstimateResult:
-    """Run ``estimator`` over one measurement sequence: x_hat (N+1, n)."""
+    """Run ``estimator`` over one measurement sequence: x_hat (N+1, n).
+
+    ``outputs``: the diagnostics keys to return (e.g. ("P", "loglik") of a Kalman-type filter,
+    ``ekf.OUTPUTS``); None: the estimator's defaults. What is not asked for is not computed."""
+    estimator, keys = select_outputs(estimator, outputs)
     y, u, t = check_measurements(estimator, y, u, t, batched=False)
     x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
-    return _run(estimator, x0, y, u, t)
+    return _run(estimator, x0, y, u, t, keys)
 
 
 @eqx.filter_jit
-def _run_batched(estimator: Estimator, x0_hat, y, u, t):
-    return jax.vmap(lambda yy: _run(estimator, x0_hat, yy, u, t))(y)
+def _run_batched(estimator: Estimator, x0_hat, y, u, t, keys=None):
+    return jax.vmap(lambda yy: _run(estimator, x0_hat, yy, u, t, keys))(y)
 
 
 def run_batched(
@@ -131,8 +159,12 @@ def run_batched(
     t: Float[Array, " N1"],
     u: Float[Array, "N1 s"] | None = None,
     x0_hat: Float[Array, " n"] | None = None,
+    *,
+    outputs=None,
 ) -> EstimateResult:
-    """Run over a batch of seeds with ``vmap``: x_hat (S, N+1, n); one input sequence for all."""
+    """Run over a batch of seeds with ``vmap``: x_hat (S, N+1, n); one input sequence for all.
+    ``outputs`` as in ``run``."""
+    estimator, keys = select_outputs(estimator, outputs)
     y, u, t = check_measurements(estimator, y, u, t, batched=True)
     x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
-    return _run_batched(estimator, x0, y, u, t)
+    return _run_batched(estimator, x0, y, u, t, keys)

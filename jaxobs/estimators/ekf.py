@@ -45,16 +45,18 @@ round-off.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_positive
 from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
-from jaxobs.estimators.base import Estimator, StepOutput
+from jaxobs.estimators.base import StepOutput, run, run_batched
 from jaxobs.estimators.integrate import (
     SCHEMES,
     check_positive_int,
@@ -62,7 +64,7 @@ from jaxobs.estimators.integrate import (
     tableau_for,
     transition,
 )
-from jaxobs.estimators.linalg import stage, symmetric
+from jaxobs.estimators.linalg import gaussian_log_density, stage, symmetric
 from jaxobs.estimators.updates import measurement_update
 from jaxobs.systems.model import dynamics_of, is_discrete
 
@@ -181,23 +183,127 @@ def process_covariance(system, config: EKFConfig):
     return Q if is_discrete(system) else Q * config.dt
 
 
-def innovation_diagnostics(r, nis, *unused):
-    """The per-step diagnostics of every Kalman-type filter: innovation (p,), NIS ()."""
-    return {"innovation": r, "nis": nis}
+OUTPUTS = ("innovation", "nis", "S", "loglik", "P", "x_pred", "P_pred")
+"""The per-step outputs every Kalman-type filter can report (``KalmanFilter.outputs``):
+innovation r_k (p,) = y_k - h(x_{k|k-1}), NIS r_k^T S_k^-1 r_k (), innovation covariance S_k
+(p, p), loglik log N(r_k; 0, S_k) () (its sum over k is the log-likelihood), the filtered
+covariance P = P_{k|k} (n, n), and the prediction x_pred = x_{k|k-1} (n,), P_pred = P_{k|k-1}
+(n, n) (k = 0: x0_hat, P0). The filtered mean x_{k|k} is the run's x_hat."""
+
+DEFAULT_OUTPUTS = ("innovation", "nis")
 
 
-def ekf(system, config: EKFConfig) -> Estimator:
-    """The continuous-time (Kalman-Bucy) EKF as a plain ``Estimator`` (module docstring).
+class KalmanFilter(eqx.Module):
+    """A Kalman-type filter (EKF both forms, IEKF, UKF) as data: an estimator of the
+    ``base.Estimator`` shape (``init(x0_hat)``, ``step(state, obs)``, n_states, n_outputs,
+    n_inputs, name) whose parameters are pytree leaves.
+
+    Attributes:
+        model: the model (a pytree: its arrays, e.g. C, E, D, are leaves).
+        config: ``EKFConfig``; Q, R, P0 are array leaves (dt, solver, ... static), so a new
+            Q/R/P0 of the same shapes reuses the compiled run, and ``jax.grad``/``jax.vmap``
+            reach them.
+        parts: a module-level function ``(model, config, *options) -> (update, predict)``:
+            ``update(x, P, y, u) -> (x+, P+, r, NIS, S, *extra)``, ``predict(x, P, u) ->
+            (x, P)``; built inside the trace from the leaves.
+        options: static options of ``parts`` (iterations, sigma-point parameters, h(x)).
+        name: a label; outputs: the diagnostics keys a step reports (``OUTPUTS`` and
+            ``extras``; default innovation, NIS), nothing else is computed;
+        extras: names of the update's extra outputs (the IEKF's "gn_step").
+
+    Step k: update with y_k, report x_{k|k}, predict to t_{k+1}; state ``EKFState``.
+    """
+
+    model: Any
+    config: EKFConfig
+    parts: Callable = eqx.field(static=True)
+    options: tuple = eqx.field(static=True, default=())
+    name: str = eqx.field(static=True, default="ekf")
+    outputs: tuple[str, ...] = eqx.field(static=True, default=DEFAULT_OUTPUTS)
+    extras: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def n_states(self) -> int:
+        return self.model.n_states
+
+    @property
+    def n_outputs(self) -> int:
+        return self.model.n_outputs
+
+    @property
+    def n_inputs(self) -> int:
+        return self.model.n_inputs
+
+    def init(self, x0):
+        return EKFState(x0, jnp.asarray(self.config.P0))
+
+    def step(self, state, obs):
+        update, predict = self.parts(self.model, self.config, *self.options)
+        x, P, r, nis, S, *extra = update(state.x, state.P, obs.y, obs.u)
+        x, P, r, nis, *extra = stage((x, P, r, nis, *extra))
+        found = {"innovation": r, "nis": nis, "S": S, "P": P, "x_pred": state.x,
+                 "P_pred": state.P, **dict(zip(self.extras, extra, strict=False))}
+        diagnostics = {k: gaussian_log_density(nis, S) if k == "loglik" else found[k]
+                       for k in self.outputs}
+        return EKFState(*predict(x, P, obs.u)), StepOutput(x, diagnostics)
+
+    def with_outputs(self, outputs) -> KalmanFilter:
+        """The same filter reporting ``outputs`` (a sequence of ``OUTPUTS`` / ``extras`` keys)."""
+        return dataclasses.replace(self, outputs=check_outputs(outputs, self.extras))
+
+    def with_config(self, **changes) -> KalmanFilter:
+        """The same filter with config fields replaced (e.g. Q=..., R=..., P0=...: arrays of the
+        same shapes reuse the compiled run). Values are not checked (they may be traced)."""
+        bad = sorted(set(changes) - set(EKFConfig._fields))
+        if bad:
+            raise JaxobsError(f"changes: expected EKFConfig fields {EKFConfig._fields}, got {bad}")
+        return dataclasses.replace(self, config=array_leaves(self.config._replace(**changes)))
+
+
+def check_outputs(outputs, extras: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """``outputs`` as a tuple of known keys (``OUTPUTS`` + ``extras``), in the given order."""
+    known = OUTPUTS + tuple(extras)
+    if isinstance(outputs, str):
+        outputs = (outputs,)
+    outputs = tuple(outputs)
+    bad = [k for k in outputs if k not in known]
+    if bad or len(set(outputs)) != len(outputs):
+        raise JaxobsError(f"outputs: expected distinct keys of {known}, got {outputs}")
+    return outputs
+
+
+def array_leaves(config: EKFConfig) -> EKFConfig:
+    """``config`` with Q, R, P0 as JAX arrays (leaves: traced, not folded into the compiled run)."""
+    return config._replace(Q=jnp.asarray(config.Q, dtype=jnp.float64),
+                           R=jnp.asarray(config.R, dtype=jnp.float64),
+                           P0=jnp.asarray(config.P0, dtype=jnp.float64))
+
+
+def kalman_filter(system, config: EKFConfig, parts: Callable, name: str, options: tuple = (),
+                  *, extras: tuple[str, ...] = (), outputs=None) -> KalmanFilter:
+    """The ``KalmanFilter`` for ``system`` with ``parts(model, config, *options)``; ``outputs``
+    None gives the defaults (innovation, NIS, and ``extras``)."""
+    outputs = DEFAULT_OUTPUTS + tuple(extras) if outputs is None else outputs
+    return KalmanFilter(system, array_leaves(config), parts, tuple(options), name,
+                        check_outputs(outputs, extras), tuple(extras))
+
+
+def ekf_parts(system, config: EKFConfig):
+    """The EKF's (update, predict): ``updates.measurement_update``, ``discrete_predict``."""
+    return (measurement_update(system, config.R, use_input=config.use_input),
+            discrete_predict(system, config))
+
+
+def ekf(system, config: EKFConfig, *, outputs=None) -> KalmanFilter:
+    """The continuous-time (Kalman-Bucy) EKF as a ``KalmanFilter`` (module docstring).
 
     Step k: update with y_k, report the filtered estimate x(t_k), predict to t_{k+1}. Any
     model of the ``systems.model`` protocol: a linear output updates in Joseph form, a
     measurement function h(x, u) by the extended update (``updates.measurement_update``); a
     discrete-time model predicts through its map, a continuous one through ``transition_of``.
-    Diagnostics: innovation (p,), NIS ().
+    Diagnostics: ``outputs`` (keys of ``OUTPUTS``; default innovation (p,), NIS ()).
     """
-    return kalman_filter(system, config,
-                         measurement_update(system, config.R, use_input=config.use_input),
-                         discrete_predict(system, config), "ekf")
+    return kalman_filter(system, config, ekf_parts, "ekf", outputs=outputs)
 
 
 def discrete_predict(system, config: EKFConfig) -> Callable:
@@ -213,30 +319,9 @@ def discrete_predict(system, config: EKFConfig) -> Callable:
     return predict
 
 
-def kalman_filter(system, config: EKFConfig, update: Callable, predict: Callable, name: str,
-                  diagnostics: Callable = innovation_diagnostics) -> Estimator:
-    """The step every Kalman-type filter here shares: ``update(x, P, y_k, u_k)`` -> (x, P, r,
-    NIS, *extra), report x(t_k), ``predict(x, P, u_k)`` -> (x, P) at t_{k+1}; ``diagnostics(r,
-    NIS, *extra)`` the per-step dict. State ``EKFState`` from (x0_hat, config.P0)."""
-
-    def init(x0):
-        return EKFState(x0, jnp.asarray(config.P0))
-
-    def step(state, obs):
-        x, P, r, nis, *extra = stage(update(state.x, state.P, obs.y, obs.u))
-        return (EKFState(*predict(x, P, obs.u)),
-                StepOutput(x, diagnostics(r, nis, *extra)))
-
-    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, name)
-
-
-def ekf_cd(system, config: EKFConfig) -> Estimator:
-    """The continuous-discrete EKF as a plain ``Estimator``: Joseph update at each sample, the
-    moment ODEs x' = f, P' = F P + P F^T + Q integrated between samples by the tableau of
-    ``config.solver`` with ``config.substeps`` steps (``integrate.propagate``)."""
-    if is_discrete(system):
-        raise JaxobsError("system: the continuous-discrete EKF integrates moment ODEs and needs "
-                          "a continuous-time model, got a discrete-time one (use ekf)")
+def moment_predict(system, config: EKFConfig) -> Callable:
+    """predict(x, P, u): the moment ODEs x' = f, P' = F P + P F^T + Q over one sample interval
+    by the tableau of ``config.solver`` with ``config.substeps`` steps."""
     Q = jnp.asarray(config.Q)
     f = dynamics_of(system, config.use_input)
     tab = tableau_for(config.solver)
@@ -250,21 +335,46 @@ def ekf_cd(system, config: EKFConfig) -> Estimator:
 
         return propagate(moments, (x, P), config.dt, tab, config.substeps)
 
-    return kalman_filter(system, config,
-                         measurement_update(system, config.R, use_input=config.use_input),
-                         predict, "ekf-cd")
+    return predict
+
+
+def ekf_cd_parts(system, config: EKFConfig):
+    """The continuous-discrete EKF's (update, predict): ``measurement_update``,
+    ``moment_predict``."""
+    return (measurement_update(system, config.R, use_input=config.use_input),
+            moment_predict(system, config))
+
+
+def ekf_cd(system, config: EKFConfig, *, outputs=None) -> KalmanFilter:
+    """The continuous-discrete EKF as a ``KalmanFilter``: Joseph update at each sample, the
+    moment ODEs x' = f, P' = F P + P F^T + Q integrated between samples by the tableau of
+    ``config.solver`` with ``config.substeps`` steps (``integrate.propagate``)."""
+    if is_discrete(system):
+        raise JaxobsError("system: the continuous-discrete EKF integrates moment ODEs and needs "
+                          "a continuous-time model, got a discrete-time one (use ekf)")
+    return kalman_filter(system, config, ekf_cd_parts, "ekf-cd", outputs=outputs)
+
+
+def log_likelihood(estimator: KalmanFilter, y, t, u=None, x0_hat=None):
+    """The log-likelihood sum_k log N(r_k; 0, S_k) of y (N+1, p) -> (), or of a batch y
+    (S, N+1, p) -> (S,) (one input sequence u (N+1, s) for all), under a Kalman-type filter
+    (``KalmanFilter``); differentiable in its leaves (Q, R, P0, the model's arrays) and x0_hat."""
+    est = estimator.with_outputs(("loglik",))
+    batched = jnp.ndim(y) == 3
+    res = (run_batched if batched else run)(est, y, t, u, x0_hat)
+    return jnp.sum(res.diagnostics["loglik"], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------
 # seeds-last fast path: derived from the per-seed steps
 
 
-def ekf_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
+def ekf_seeds_last(system, config: EKFConfig, *, outputs=None) -> SeedsLastEstimator:
     """``ekf`` in the seeds-last layout (run with ``_batching.run.run_seeds_last``), derived from
     its per-seed step (``_batching.run.seeds_last_of``)."""
-    return seeds_last_of(ekf(system, config))
+    return seeds_last_of(ekf(system, config, outputs=outputs))
 
 
-def ekf_cd_seeds_last(system, config: EKFConfig) -> SeedsLastEstimator:
+def ekf_cd_seeds_last(system, config: EKFConfig, *, outputs=None) -> SeedsLastEstimator:
     """``ekf_cd`` in the seeds-last layout, derived from its per-seed step."""
-    return seeds_last_of(ekf_cd(system, config))
+    return seeds_last_of(ekf_cd(system, config, outputs=outputs))

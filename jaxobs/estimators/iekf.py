@@ -26,13 +26,7 @@ import numpy as np
 
 from jaxobs._validation import JaxobsError
 from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
-from jaxobs.estimators.base import Estimator
-from jaxobs.estimators.ekf import (
-    EKFConfig,
-    discrete_predict,
-    innovation_diagnostics,
-    kalman_filter,
-)
+from jaxobs.estimators.ekf import EKFConfig, KalmanFilter, discrete_predict, kalman_filter
 from jaxobs.estimators.integrate import check_positive_int
 from jaxobs.estimators.updates import measurement_update
 
@@ -44,24 +38,28 @@ def check_iterations(iterations) -> int:
     return check_positive_int("iterations", iterations)
 
 
-def iekf_diagnostics(r, nis, gn_step):
-    """The EKF's innovation (p,) and NIS () at the prediction, and max |x_N - x_{N-1}| ()."""
-    return {**innovation_diagnostics(r, nis), "gn_step": gn_step}
+def iekf_parts(system, config: EKFConfig, iterations: int, measurement: Callable | None):
+    """The IEKF's (update, predict): ``measurement_update`` with ``iterations`` Gauss-Newton
+    steps, the EKF's ``discrete_predict``."""
+    return (measurement_update(system, config.R, iterations, measurement=measurement,
+                               use_input=config.use_input),
+            discrete_predict(system, config))
 
 
 def iekf(system, config: EKFConfig, iterations: int = 2, *,
-         measurement: Callable | None = None) -> Estimator:
-    """The iterated EKF as a plain ``Estimator``: state ``ekf.EKFState``; diagnostics
-    innovation (p,), NIS () (at the prediction, as the EKF's) and gn_step ()."""
+         measurement: Callable | None = None, outputs=None) -> KalmanFilter:
+    """The iterated EKF as an ``ekf.KalmanFilter``: state ``ekf.EKFState``; diagnostics
+    ``outputs`` (``ekf.OUTPUTS`` and "gn_step", max |x_N - x_{N-1}| (); default innovation
+    (p,), NIS () (at the prediction, as the EKF's) and gn_step)."""
     iterations = check_iterations(iterations)
-    update = measurement_update(system, config.R, iterations, measurement=measurement,
-                                use_input=config.use_input)
-    return kalman_filter(system, config, update, discrete_predict(system, config), "iekf",
-                         iekf_diagnostics)
+    measurement_update(system, config.R, iterations, measurement=measurement)  # checks h
+    return kalman_filter(system, config, iekf_parts, "iekf", (iterations, measurement),
+                         extras=("gn_step",), outputs=outputs)
 
 
 def iekf_seeds_last(system, config: EKFConfig, iterations: int = 2, *,
-                    measurement: Callable | None = None) -> SeedsLastEstimator:
+                    measurement: Callable | None = None, outputs=None) -> SeedsLastEstimator:
     """``iekf`` in the seeds-last layout (run with ``_batching.run.run_seeds_last``), derived from
     its per-seed step (``_batching.run.seeds_last_of``)."""
-    return seeds_last_of(iekf(system, config, iterations, measurement=measurement))
+    return seeds_last_of(iekf(system, config, iterations, measurement=measurement,
+                              outputs=outputs))

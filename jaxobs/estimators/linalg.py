@@ -58,10 +58,29 @@ def spd_solve(S, B):
 
 def joseph_update(x, P, y, C, R):
     """The Kalman update of N(x (n,), P (n, n)) with y (p,) = C x + v, v ~ N(0, R), in Joseph
-    form: (x+, P+, innovation r (p,), NIS r^T S^-1 r ())."""
+    form: (x+, P+, innovation r (p,), NIS r^T S^-1 r (), innovation covariance S (p, p))."""
     r = y - C @ x
     PCt = P @ C.T
-    Sinv = spd_inverse(symmetric(C @ PCt + R))
+    S = symmetric(C @ PCt + R)
+    Sinv = spd_inverse(S)
     K, r, Sinv = stage((PCt @ Sinv, r, Sinv))
     L = jnp.eye(x.shape[0], dtype=x.dtype) - K @ C
-    return x + K @ r, symmetric(L @ P @ L.T + K @ R @ K.T), r, r @ Sinv @ r
+    return x + K @ r, symmetric(L @ P @ L.T + K @ R @ K.T), r, r @ Sinv @ r, S
+
+
+def spd_logdet(S):
+    """log det S of a symmetric positive definite (p, p) matrix: closed form for p <= 2, the
+    Cholesky factor's diagonal otherwise."""
+    p = S.shape[0]
+    if p == 1:
+        return jnp.log(S[0, 0])
+    if p == 2:
+        return jnp.log(S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0])
+    L = jax.lax.linalg.cholesky(S, symmetrize_input=False)
+    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
+
+
+def gaussian_log_density(nis, S):
+    """log N(r; 0, S) from the NIS r^T S^-1 r () and S (p, p):
+    -(NIS + log det S + p log 2 pi) / 2."""
+    return -0.5 * (nis + spd_logdet(S) + S.shape[0] * jnp.log(2.0 * jnp.pi))

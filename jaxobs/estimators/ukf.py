@@ -32,8 +32,13 @@ import numpy as np
 
 from jaxobs._validation import JaxobsError
 from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
-from jaxobs.estimators.base import Estimator
-from jaxobs.estimators.ekf import EKFConfig, kalman_filter, process_covariance, transition_of
+from jaxobs.estimators.ekf import (
+    EKFConfig,
+    KalmanFilter,
+    kalman_filter,
+    process_covariance,
+    transition_of,
+)
 from jaxobs.estimators.linalg import joseph_update, spd_inverse, stage, symmetric
 from jaxobs.estimators.updates import output_function
 
@@ -103,12 +108,13 @@ def unscented_transform(fun: Callable, x, P, w: SigmaWeights):
 
 def ukf_update(x, P, y, h: Callable, R, w: SigmaWeights):
     """Measurement update through h(x) (one argument): filtered x (n,), P (n, n), innovation
-    (p,), NIS ()."""
-    y_hat, S, Pxy = unscented_transform(h, x, P, w)
-    Sinv = spd_inverse(S + R)
+    (p,), NIS (), innovation covariance S (p, p)."""
+    y_hat, Shh, Pxy = unscented_transform(h, x, P, w)
+    S = Shh + R
+    Sinv = spd_inverse(S)
     r = y - y_hat
     K, r, Sinv = stage((Pxy @ Sinv, r, Sinv))
-    return x + K @ r, symmetric(P - K @ Pxy.T), r, r @ Sinv @ r
+    return x + K @ r, symmetric(P - K @ Pxy.T), r, r @ Sinv @ r, S
 
 
 def ukf_predict(x, P, u, F: Callable, Qd, w: SigmaWeights):
@@ -117,13 +123,10 @@ def ukf_predict(x, P, u, F: Callable, Qd, w: SigmaWeights):
     return x_p, P_p + Qd
 
 
-def ukf(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
-        measurement: Callable | None = None) -> Estimator:
-    """The UKF as a plain ``Estimator``: state ``ekf.EKFState``; diagnostics innovation (p,),
-    NIS () as the EKF's. With a linear output (the model's C x, no ``measurement``) the update
-    is the Kalman update (``linalg.joseph_update``), which the unscented transform of C x
-    equals; a measurement function (the model's h(x, u), or ``measurement=h(x)`` overriding
-    it) runs the sigma points through h. The transition is the EKF's (``ekf.transition_of``)."""
+def ukf_parts(system, config: EKFConfig, params: UKFParams, measurement: Callable | None):
+    """The UKF's (update, predict): the Kalman update for a linear output C x (which the
+    unscented transform of C x equals), else sigma points through h; sigma points of the
+    filtered estimate through the EKF's transition (``ekf.transition_of``), + Q_d."""
     w = sigma_weights(system.n_states, params)
     h, C = output_function(system, measurement, config.use_input)
     F = transition_of(system, config)
@@ -137,11 +140,26 @@ def ukf(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
     def predict(x, P, u):
         return ukf_predict(x, P, u, F, Qd, w)
 
-    return kalman_filter(system, config, update, predict, "ukf")
+    return update, predict
+
+
+def ukf(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
+        measurement: Callable | None = None, outputs=None) -> KalmanFilter:
+    """The UKF as an ``ekf.KalmanFilter``: state ``ekf.EKFState``; diagnostics ``outputs``
+    (``ekf.OUTPUTS``; default innovation (p,), NIS () as the EKF's). With a linear output (the
+    model's C x, no ``measurement``) the update is the Kalman update
+    (``linalg.joseph_update``), which the unscented transform of C x equals; a measurement
+    function (the model's h(x, u), or ``measurement=h(x)`` overriding it) runs the sigma points
+    through h. The transition is the EKF's (``ekf.transition_of``)."""
+    params = UKFParams(*params)
+    sigma_weights(system.n_states, params)  # checks the parameters
+    output_function(system, measurement, config.use_input)  # checks h
+    return kalman_filter(system, config, ukf_parts, "ukf", (params, measurement),
+                         outputs=outputs)
 
 
 def ukf_seeds_last(system, config: EKFConfig, params: UKFParams = UKFParams(), *,
-                   measurement: Callable | None = None) -> SeedsLastEstimator:
+                   measurement: Callable | None = None, outputs=None) -> SeedsLastEstimator:
     """``ukf`` in the seeds-last layout (run with ``_batching.run.run_seeds_last``), derived from
     its per-seed step (``_batching.run.seeds_last_of``)."""
-    return seeds_last_of(ukf(system, config, params, measurement=measurement))
+    return seeds_last_of(ukf(system, config, params, measurement=measurement, outputs=outputs))

@@ -1,6 +1,7 @@
 """The measurement updates of the Kalman-type filters, per seed, written once.
 
-    update = measurement_update(model, R, iterations=1)     # (x, P, y, u) -> (x+, P+, r, NIS, step)
+    update = measurement_update(model, R, iterations=1)
+    x, P, r, nis, S, step = update(x, P, y, u)     # S: the innovation covariance
 
 - linear output y = C x (``model.C`` not None): the Kalman update in Joseph form
   (``linalg.joseph_update``); iterating changes nothing, so it is done once;
@@ -8,7 +9,8 @@
   |y - h(x)|^2_{R^-1} + |x - x_pred|^2_{P^-1} from x_0 = x_pred (Bell & Cathey 1993), with
   H_i = dh/dx(x_i) (``jax.jacfwd``) and each iterate the Joseph update of the prediction with the
   linearized measurement y - h(x_i) + H_i x_i. One iteration is the EKF's update; more are the
-  iterated EKF's. The innovation and NIS reported are those at the prediction (iteration 0).
+  iterated EKF's. The innovation, its covariance S and NIS reported are those at the prediction
+(iteration 0).
 """
 
 from __future__ import annotations
@@ -52,21 +54,21 @@ def output_function(model, measurement: Callable | None = None,
 
 def extended_update(x, P, y, u, h: Callable, R, iterations: int = 1):
     """Iterated extended update of N(x (n,), P (n, n)) with y (p,) = h(x, u) + v, v ~ N(0, R):
-    (x+, P+, innovation (p,), NIS (), max |x_N - x_{N-1}| ())."""
+    (x+, P+, innovation (p,), NIS (), innovation covariance S (p, p), max |x_N - x_{N-1}| ())."""
     x_i = x
     for i in range(iterations):
         hx, H = h(x_i, u), stage(jax.jacfwd(lambda z: h(z, u))(x_i))
-        x_next, P_i, r_i, nis_i = joseph_update(x, P, y - hx + H @ x_i, H, R)
+        x_next, P_i, r_i, nis_i, S_i = joseph_update(x, P, y - hx + H @ x_i, H, R)
         if i == 0:
-            r, nis = y - hx, nis_i
+            r, nis, S = y - hx, nis_i, S_i
         step = jnp.max(jnp.abs(x_next - x_i))
         x_i = x_next
-    return x_i, P_i, r, nis, step
+    return x_i, P_i, r, nis, S, step
 
 
 def measurement_update(model, R, iterations: int = 1, *,
                        measurement: Callable | None = None, use_input: bool = True) -> Callable:
-    """update(x, P, y, u) -> (x+, P+, innovation, NIS, last Gauss-Newton step size) for
+    """update(x, P, y, u) -> (x+, P+, innovation, NIS, S, last Gauss-Newton step size) for
     ``model``'s output (module docstring); R (p, p) the measurement covariance."""
     iterations = check_positive_int("iterations", iterations)
     h, C = output_function(model, measurement, use_input)
@@ -74,8 +76,7 @@ def measurement_update(model, R, iterations: int = 1, *,
 
     if C is not None:
         def linear(x, P, y, u):
-            x_new, P_new, r, nis = joseph_update(x, P, y, C, R)
-            return x_new, P_new, r, nis, jnp.zeros((), dtype=x.dtype)
+            return (*joseph_update(x, P, y, C, R), jnp.zeros((), dtype=x.dtype))
 
         return linear
 

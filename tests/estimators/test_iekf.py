@@ -95,7 +95,7 @@ def test_iterations_reach_the_map_update():
                                              jnp.asarray(R), it),
                   static_argnums=0)
     x1, *_ = upd(1)
-    x12, _, _, _, last = upd(12)
+    x12, *_, last = upd(12)  # (x+, P+, r, NIS, S, step)
     np.testing.assert_allclose(x12, best, atol=1e-6)
     assert float(last) < 1e-10  # the Gauss-Newton steps have converged
     assert np.max(np.abs(np.asarray(x1) - best)) > 1e-2  # one step (the EKF) is far from it

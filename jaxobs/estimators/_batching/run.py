@@ -29,6 +29,7 @@ from jaxobs.estimators.base import (
     Observation,
     check_measurements,
     check_x0,
+    pick,
 )
 
 
@@ -90,11 +91,17 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
         return jax.tree_util.tree_map(
             lambda a: jnp.broadcast_to(a[..., None], (*a.shape, n_seeds)), est.init(x0))
 
+    # traced leaves (the filter's parameters under jax.grad / jax.vmap / jit) cannot be folded
+    # into the entry-by-entry step: vmap over the seeds then
+    traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(est))
+
     def step(state, obs):
-        if jax.default_backend() != "cpu":
+        if traced or jax.default_backend() != "cpu":
             return vmapped_step(state, obs.y, obs.u, obs.t)
         return staged_step(raw, cache, state, obs.y, obs.u, obs.t)
 
+    if notes is None and traced:
+        notes = ("step: traced parameters, vmap over the seeds",)
     if notes is None:
         x0 = jnp.zeros(est.n_states)
         s0 = jax.eval_shape(est.init, x0)
@@ -195,15 +202,22 @@ def run_seeds_last(
     x0_hat=None,
     *,
     diagnostics: bool = False,
+    outputs=None,
 ) -> EstimateResult:
     """Run over a batch of seeds in the seeds-last layout: y (S, N+1, p) -> x_hat (S, N+1, n).
 
     ``u`` (N+1, s) is shared by every seed; None means no input (the model's input term is
     dropped, which is exact when the input is zero). ``diagnostics`` keeps the per-step
-    diagnostics, (S, N+1, ...), otherwise they are not computed. Each seed's numbers do not
-    depend on the other seeds of the batch (run a large study in chunks of seeds).
+    diagnostics, (S, N+1, ...), otherwise they are not computed. ``outputs``: the diagnostics
+    keys to keep (implies ``diagnostics``); the estimator computes those it was derived with
+    (e.g. ``ekf_seeds_last(system, config, outputs=("P", "loglik"))``). Each seed's numbers do
+    not depend on the other seeds of the batch (run a large study in chunks of seeds).
     """
     no_input = u is None
     y, u, t = check_measurements(est, y, u, t, batched=True)
     x0 = check_x0(est, np.zeros(est.n_states) if x0_hat is None else x0_hat)
-    return _run(est, x0, y, None if no_input else u, t, diagnostics)
+    keys = None if outputs is None else ((outputs,) if isinstance(outputs, str)
+                                         else tuple(outputs))
+    res = _run(est, x0, y, None if no_input else u, t, diagnostics or keys is not None)
+    return res if keys is None else EstimateResult(res.x_hat, pick(res.diagnostics, keys,
+                                                                   est.name))
