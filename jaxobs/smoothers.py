@@ -24,6 +24,8 @@ from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
 from jaxobs._validation import JaxobsError
+from jaxobs.estimators.ukf import UKFParams
+from jaxobs.estimators.ukf import sigma_weights as ukf_sigma_weights
 
 
 class Smoothed(NamedTuple):
@@ -34,15 +36,9 @@ class Smoothed(NamedTuple):
     gains: jax.Array
 
 
-class SigmaParams(NamedTuple):
-    """Van der Merwe's scaled sigma points: lambda = alpha^2 (n + kappa) - n.
-
-    dynamax's defaults are alpha = sqrt(3), beta = 2, kappa = 1; jaxobs's UKF uses 1, 2, 0.
-    """
-
-    alpha: float = 1.0
-    beta: float = 2.0
-    kappa: float = 0.0
+SigmaParams = UKFParams
+"""Van der Merwe's scaled sigma points (alpha, beta, kappa): the UKF's ``ukf.UKFParams``.
+dynamax's defaults are alpha = sqrt(3), beta = 2, kappa = 1; jaxobs's UKF uses 1, 2, 0."""
 
 
 def rts_from_predictions(filtered_means, filtered_covs, predicted_means, predicted_covs,
@@ -130,15 +126,13 @@ def unscented_rts(filtered_means, filtered_covs, transition: Callable, Q, inputs
 
 
 def sigma_weights(n: int, sigma: SigmaParams = SigmaParams()):
-    """Mean weights Wm (2n+1,), covariance weights Wc (2n+1,) and the spread sqrt(n + lambda)."""
-    alpha, beta, kappa = sigma
-    lam = alpha**2 * (n + kappa) - n
-    if isinstance(lam, int | float) and not n + lam > 0:
+    """Mean weights Wm (2n+1,), covariance weights Wc (2n+1,) and the spread sqrt(n + lambda):
+    the UKF's (``ukf.sigma_weights``) as arrays."""
+    alpha, _, kappa = (float(v) for v in sigma)
+    if not alpha**2 * (n + kappa) > 0:
         raise JaxobsError(f"sigma: expected alpha^2 (n + kappa) > 0 (n={n}), got {tuple(sigma)}")
-    rest = jnp.full(2 * n, 0.5 / (n + lam))
-    wm = jnp.concatenate([jnp.array([lam / (n + lam)]), rest])
-    wc = wm.at[0].add(1.0 - alpha**2 + beta)
-    return wm, wc, jnp.sqrt(n + lam)
+    w = ukf_sigma_weights(n, SigmaParams(*sigma))
+    return jnp.asarray(w.wm), jnp.asarray(w.wc), w.spread
 
 
 def _smooth(predict: Callable, filtered_means, filtered_covs, Qs, inputs, jitter,
