@@ -20,6 +20,7 @@ COMMANDS = (
     ("reproduce", "reproduce"),
     ("tune-mhe", "tune_mhe"),
     ("estimate", "estimate"),
+    ("fit", "fit"),
 )
 
 EXIT_CODES = """exit codes:

@@ -76,8 +76,10 @@ def fit(loglik: Callable, params, data, *, kinds=None,
 
     Stops when |loss_i - loss_{i - patience}| <= rtol |loss_i| (converged), at max_iter, or at a
     non-finite loss (params from the last finite one). optimizer defaults to
-    optax.adam(learning_rate). print_every > 0 prints a progress line every that many
-    iterations; callback(iteration, loss, params) is called at every iteration.
+    optax.adam(learning_rate); any optax transformation, also one with a line search
+    (``optax.lbfgs()``: it is given the value, the gradient and the loss function).
+    print_every > 0 prints a progress line every that many iterations;
+    callback(iteration, loss, params) is called at every iteration.
     """
     for name, value in (("max_iter", max_iter), ("patience", patience)):
         if isinstance(value, bool) or int(value) != value or value < 1:
@@ -93,7 +95,9 @@ def fit(loglik: Callable, params, data, *, kinds=None,
     @jax.jit
     def step(z, state, data):
         value, grad = jax.value_and_grad(loss)(z, data)
-        updates, state = opt.update(grad, state, z)
+        # optimizers with a line search (optax.lbfgs) take the value and the loss function
+        updates, state = opt.update(grad, state, z, value=value, grad=grad,
+                                    value_fn=lambda v: loss(v, data))
         return optax.apply_updates(z, updates), state, value
 
     z = to_unconstrained(params, kinds)

@@ -1,0 +1,165 @@
+"""Learn noise covariances (and a physical parameter) by maximum likelihood through the EKF.
+
+    python examples/fit_noise.py [--quick] [--plot loss.png]
+
+1. dynamax's pendulum (Euler, dt = 0.0125, the angle measured through sin), here with process
+   noise on both states: 50 simulated trajectories of 200 steps, Q (a full 2x2 covariance,
+   log-Cholesky) and R (1x1) fitted from Q = 4 Q_true, R = R_true / 4 by ``jaxobs.fit`` (L-BFGS)
+   on the
+   sum of the EKF's log-likelihoods (``ekf.log_likelihood``, vmapped over the trajectories).
+2. The two-link arm (paper noise convention: x_{k+1} = x_k + dt (f + w_k), y_k = C x_k + v_k)
+   with w ~ N(0, 10 I4), v ~ N(0, 1e-4 I2) (the paper's 0.1 and 0.1 leave the process noise
+   buried under the measurement noise: q is then barely identifiable): 50 trajectories of 1 s
+   from x0 = (1, 1, 1, 1) under a sinusoidal torque; the EKF's Q = q dt I4 (intensity),
+   R = r I2 and the friction p6 fitted from q, r and p6 off by factors 3, 1/3 and 1.5.
+
+Each fit prints its progress, the truth, the estimate and the relative errors; the loss curves
+(-log-likelihood per sample) are plotted to --plot. --quick: 8 trajectories and fewer
+iterations (the test suite's run; the accuracy targets are for the full run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import jaxobs  # noqa: F401  (float64)
+from jaxobs.estimators import ekf as E
+from jaxobs.fit import fit
+from jaxobs.simulate import Scenario, simulate
+from jaxobs.systems.model import StateSpaceModel
+from jaxobs.systems.two_link_arm import ArmParams, arm_drift, arm_input_matrix, two_link_arm
+
+DT, G = 0.0125, 9.8
+
+
+def pendulum(x, u):
+    return jnp.array([x[0] + x[1] * DT, x[1] - G * jnp.sin(x[0]) * DT])
+
+
+PENDULUM = StateSpaceModel(pendulum, n_states=2, measurement=lambda x, u: jnp.sin(x[:1]),
+                           time="discrete", name="pendulum")
+
+
+def pendulum_data(n_traj: int, steps: int, Q, R, seed: int = 0):
+    """(y (S, N+1, 1), t (N+1,)) from the pendulum with x0 ~ N((pi/2, 0), 0.1 I)."""
+    def one(key):
+        k0, kw, kv = jax.random.split(key, 3)
+        x0 = jnp.array([np.pi / 2, 0.0]) + jnp.sqrt(0.1) * jax.random.normal(k0, (2,))
+        w = jax.random.multivariate_normal(kw, jnp.zeros(2), Q, (steps,))
+        v = jnp.sqrt(R[0, 0]) * jax.random.normal(kv, (steps + 1, 1))
+
+        def step(x, wk):
+            return pendulum(x, None) + wk, x
+
+        xN, xs = jax.lax.scan(step, x0, w)
+        xs = jnp.concatenate([xs, xN[None]])
+        return jnp.sin(xs[:, :1]) + v
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_traj)
+    return jax.jit(jax.vmap(one))(keys), DT * np.arange(steps + 1)
+
+
+def fit_pendulum(n_traj: int, max_iter: int, Q_true=np.diag([1e-3, 1e-2]), R_true=0.01):
+    Q_true, R_true = np.asarray(Q_true), np.atleast_2d(R_true)
+    y, t = pendulum_data(n_traj, 200, jnp.asarray(Q_true), jnp.asarray(R_true))
+    x0, P0 = jnp.array([np.pi / 2, 0.0]), 0.1 * jnp.eye(2)
+    n_samples = y.shape[0] * y.shape[1]
+
+    def loglik(params, y):
+        cfg = E.EKFConfig(DT, params["Q"], params["R"], P0)
+        return jnp.sum(E.log_likelihood(E.ekf(PENDULUM, cfg), y, t, x0_hat=x0)) / n_samples
+
+    start = {"Q": 4 * Q_true, "R": R_true / 4}
+    res = fit(loglik, start, y, kinds={"Q": "covariance", "R": "covariance"},
+              optimizer=optax.lbfgs(), max_iter=max_iter, rtol=1e-10, patience=5,
+              print_every=10)
+    Q, R = np.asarray(res.params["Q"]), np.asarray(res.params["R"])
+    errors = {"Q (Frobenius)": np.linalg.norm(Q - Q_true) / np.linalg.norm(Q_true),
+              "Q[0,0]": abs(Q[0, 0] / Q_true[0, 0] - 1), "Q[1,1]": abs(Q[1, 1] / Q_true[1, 1] - 1),
+              "R": abs(R[0, 0] / R_true[0, 0] - 1)}
+    print(f"pendulum: Q true {np.diag(Q_true)} fitted\n{Q}\n  R true {R_true[0, 0]} fitted "
+          f"{R[0, 0]:.5g}")
+    return res, errors
+
+
+def arm_model(p6):
+    """The arm as a StateSpaceModel with the friction p6 a (traceable) argument."""
+    p = ArmParams()._replace(p6=p6)
+
+    def f(x, u):
+        return arm_drift(p, x) + arm_input_matrix(p, x) @ u
+
+    return StateSpaceModel(f, n_states=4, C=np.hstack([np.eye(2), np.zeros((2, 2))]),
+                           n_inputs=2, name="two_link_arm")
+
+
+def torque(t):
+    return jnp.stack([2.0 * jnp.sin(2.0 * t), 1.5 * jnp.cos(3.0 * t)])
+
+
+def fit_arm(n_traj: int, max_iter: int, t_final: float = 1.0):
+    true = {"q": 10.0, "r": 1e-4, "p6": ArmParams().p6}
+    sigma = np.diag([true["q"]] * 4 + [true["r"]] * 2)  # w (4,) on f, v (2,) on y
+    sc = Scenario(two_link_arm(), (1.0, 1.0, 1.0, 1.0), 1e-3, t_final, "paper", sigma, torque)
+    tr = simulate(sc, n_traj)
+    y, t, u, dt = tr.y, tr.t, tr.u, sc.dt
+    x0, P0 = jnp.ones(4), 0.01 * jnp.eye(4)  # the scenario starts at x0 = (1, 1, 1, 1)
+    n_samples = y.shape[0] * y.shape[1]
+
+    def loglik(params, y):
+        # paper convention: Q (intensity) = dt Sigma_w, R = Sigma_v (``ekf.noise_statistics``)
+        cfg = E.EKFConfig(dt, params["q"] * dt * jnp.eye(4), params["r"] * jnp.eye(2), P0)
+        est = E.ekf(arm_model(params["p6"]), cfg)
+        return jnp.sum(E.log_likelihood(est, y, t, u, x0_hat=x0)) / n_samples
+
+    start = {"q": 3 * true["q"], "r": true["r"] / 3, "p6": 1.5 * true["p6"]}
+    res = fit(loglik, start, y, kinds={"q": "positive", "r": "positive", "p6": "positive"},
+              optimizer=optax.lbfgs(), max_iter=max_iter, rtol=1e-10, patience=5,
+              print_every=10)
+    got = {k: float(v) for k, v in res.params.items()}
+    errors = {k: abs(got[k] / true[k] - 1) for k in true}
+    print(f"arm: true {true} fitted { {k: round(v, 6) for k, v in got.items()} }")
+    return res, errors
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="8 trajectories, few iterations")
+    ap.add_argument("--plot", default="fit_noise.png", help="the loss curves' figure")
+    args = ap.parse_args(argv)
+    n_traj = 8 if args.quick else 50
+    t0 = time.perf_counter()
+    pend, pend_err = fit_pendulum(n_traj, 5 if args.quick else 200)
+    arm, arm_err = fit_arm(n_traj, 3 if args.quick else 100, 0.2 if args.quick else 1.0)
+    seconds = time.perf_counter() - t0
+    for name, errs, target in (("pendulum", pend_err, 0.10), ("arm", arm_err, 0.05)):
+        worst = max(errs.values())
+        line = ", ".join(f"{k} {100 * v:.2f}%" for k, v in errs.items())
+        print(f"{name}: relative errors {line}; worst {100 * worst:.2f}% "
+              f"({'within' if worst <= target else 'OUTSIDE'} {100 * target:.0f}%)")
+    print(f"total {seconds:.1f} s")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for ax, res, title in zip(axes, (pend, arm), ("pendulum: Q, R", "arm: q, r, p6"),
+                              strict=True):
+        ax.plot(res.losses)
+        ax.set(title=title, xlabel="iteration", ylabel="-log-likelihood per sample")
+    fig.tight_layout()
+    fig.savefig(args.plot, dpi=100)
+    print(f"loss curves: {args.plot}")
+    return pend_err, arm_err
+
+
+if __name__ == "__main__":
+    main()
