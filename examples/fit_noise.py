@@ -42,8 +42,8 @@ def pendulum(x, u):
     return jnp.array([x[0] + x[1] * DT, x[1] - G * jnp.sin(x[0]) * DT])
 
 
-PENDULUM = StateSpaceModel(pendulum, n_states=2, measurement=lambda x, u: jnp.sin(x[:1]),
-                           time="discrete", name="pendulum")
+PENDULUM = StateSpaceModel(pendulum, n_states=2, C=[[1.0, 0.0]], time="discrete",
+                           name="pendulum")
 
 
 def pendulum_data(n_traj: int, steps: int, Q, R, seed: int = 0):
@@ -59,15 +59,16 @@ def pendulum_data(n_traj: int, steps: int, Q, R, seed: int = 0):
 
         xN, xs = jax.lax.scan(step, x0, w)
         xs = jnp.concatenate([xs, xN[None]])
-        return jnp.sin(xs[:, :1]) + v
+        return xs[:, :1] + v
 
     keys = jax.random.split(jax.random.PRNGKey(seed), n_traj)
     return jax.jit(jax.vmap(one))(keys), DT * np.arange(steps + 1)
 
 
-def fit_pendulum(n_traj: int, max_iter: int, Q_true=np.diag([1e-3, 1e-2]), R_true=0.01):
+def fit_pendulum(n_traj: int, max_iter: int, Q_true=np.diag([1e-4, 0.1]), R_true=1e-3,
+                 steps: int = 400):
     Q_true, R_true = np.asarray(Q_true), np.atleast_2d(R_true)
-    y, t = pendulum_data(n_traj, 200, jnp.asarray(Q_true), jnp.asarray(R_true))
+    y, t = pendulum_data(n_traj, steps, jnp.asarray(Q_true), jnp.asarray(R_true))
     x0, P0 = jnp.array([np.pi / 2, 0.0]), 0.1 * jnp.eye(2)
     n_samples = y.shape[0] * y.shape[1]
 

@@ -38,3 +38,11 @@ def test_flexible_joint_runs_end_to_end_with_a_verified_design(tmp_path):
         assert (tmp_path / f"{stem}.png").stat().st_size > 0
     design = json.loads((tmp_path / "design.json").read_text())
     assert design["verified"] is True and design["theta_names"] == []
+
+
+def test_fit_noise_runs_quick(tmp_path):
+    plot = tmp_path / "loss.png"
+    proc = run_example("fit_noise.py", "--quick", "--plot", str(plot))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "pendulum: relative errors" in proc.stdout and "arm: relative errors" in proc.stdout
+    assert plot.stat().st_size > 0

@@ -4,7 +4,8 @@
 seeds-last fast Monte Carlo path (``SeedsLastEstimator``, ``seeds_last_of``, ``run_seeds_last``),
 derived from each filter's per-seed step; ``linalg`` and ``integrate`` the building blocks.
 The Kalman-Bucy EKF is ``jaxobs.estimators.ekf.ekf`` (not re-exported here: the name is its
-module's).
+module's); every Kalman-type filter is a ``KalmanFilter`` (its Q, R, P0 and model arrays pytree
+leaves), whose runs report ``OUTPUTS`` on request and whose ``log_likelihood`` is differentiable.
 """
 
 from jaxobs.estimators._batching.run import SeedsLastEstimator, run_seeds_last, seeds_last_of
@@ -17,12 +18,15 @@ from jaxobs.estimators.base import (
     run_batched,
 )
 from jaxobs.estimators.ekf import (
+    OUTPUTS,
     EKFConfig,
+    KalmanFilter,
     config_for,
     ekf_cd,
     ekf_cd_seeds_last,
     ekf_config,
     ekf_seeds_last,
+    log_likelihood,
     noise_statistics,
 )
 from jaxobs.estimators.nlpv import (
@@ -35,9 +39,11 @@ from jaxobs.estimators.nlpv import (
 )
 
 __all__ = [
+    "OUTPUTS",
     "EKFConfig",
     "EstimateResult",
     "Estimator",
+    "KalmanFilter",
     "NLPVConfig",
     "Observation",
     "SeedsLastEstimator",
@@ -48,6 +54,7 @@ __all__ = [
     "ekf_cd_seeds_last",
     "ekf_config",
     "ekf_seeds_last",
+    "log_likelihood",
     "nlpv_config",
     "nlpv_observer",
     "nlpv_observer_seeds_last",

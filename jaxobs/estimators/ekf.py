@@ -37,7 +37,14 @@ samples the moment ODEs x' = f(x, u), P' = F P + P F^T + Q integrated by the tab
 fixed-step solver (``EKFConfig.solver``, ``substeps`` steps per sample interval;
 ``integrate.propagate``: diffrax's arithmetic up to the order of the additions).
 
-Each form is one per-seed ``Estimator`` (``base.run`` / ``base.run_batched``); its seeds-last
+**Parameters and outputs.** Each form (and the IEKF, the UKF) is a ``KalmanFilter``: data whose
+Q, R, P0 and the model's arrays are pytree leaves, so a filter with new values of the same
+shapes reuses the compiled run, and ``jax.grad`` / ``jax.vmap`` reach them (``log_likelihood``,
+``KalmanFilter.with_config``). A run reports the diagnostics asked for (``OUTPUTS``: filtered
+and predicted covariances, innovations and their covariances, NIS, the log-likelihood
+increments; ``run(est, y, t, outputs=("P", "loglik"))``), and computes nothing else.
+
+Each form is one per-seed estimator (``base.run`` / ``base.run_batched``); its seeds-last
 layout (``ekf_seeds_last``, ``ekf_cd_seeds_last``; run with ``run_seeds_last``), the fast Monte
 Carlo path, is derived from that step (``_batching.run.seeds_last_of``): the same numbers to
 round-off.
