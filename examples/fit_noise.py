@@ -2,14 +2,15 @@
 
     python examples/fit_noise.py [--quick] [--plot loss.png]
 
-1. dynamax's pendulum (Euler, dt = 0.0125, the angle measured through sin), here with process
-   noise on both states: 50 simulated trajectories of 200 steps, Q (a full 2x2 covariance,
-   log-Cholesky) and R (1x1) fitted from Q = 4 Q_true, R = R_true / 4 by ``jaxobs.fit`` (L-BFGS)
-   on the
-   sum of the EKF's log-likelihoods (``ekf.log_likelihood``, vmapped over the trajectories).
+1. A pendulum (dynamax's demo: Euler, dt = 0.0125, g = 9.8) with its angle measured
+   (y = x1 + v, v ~ N(0, 1e-3)) and process noise on both states, Q = diag(1e-4, 0.1) per
+   step: 50 simulated trajectories of 400 steps from x0 ~ N((pi/2, 0), 0.1 I); Q (a full 2x2
+   covariance, log-Cholesky) and R fitted from Q = 4 Q_true, R = R_true / 4 by ``jaxobs.fit``
+   (L-BFGS) on the sum of the EKF's log-likelihoods (``ekf.log_likelihood``, vmapped over the
+   trajectories). Errors: |Q - Q_true|_F / |Q_true|_F, each diagonal entry, R.
 2. The two-link arm (paper noise convention: x_{k+1} = x_k + dt (f + w_k), y_k = C x_k + v_k)
-   with w ~ N(0, 10 I4), v ~ N(0, 1e-4 I2) (the paper's 0.1 and 0.1 leave the process noise
-   buried under the measurement noise: q is then barely identifiable): 50 trajectories of 1 s
+   with w ~ N(0, I4), v ~ N(0, 1e-4 I2) (chosen so that the process noise shows above the
+   measurement noise; the paper's 0.1 and 0.1 were not tried here): 50 trajectories of 1 s
    from x0 = (1, 1, 1, 1) under a sinusoidal torque; the EKF's Q = q dt I4 (intensity),
    R = r I2 and the friction p6 fitted from q, r and p6 off by factors 3, 1/3 and 1.5.
 
@@ -105,7 +106,7 @@ def torque(t):
 
 
 def fit_arm(n_traj: int, max_iter: int, t_final: float = 1.0):
-    true = {"q": 10.0, "r": 1e-4, "p6": ArmParams().p6}
+    true = {"q": 1.0, "r": 1e-4, "p6": ArmParams().p6}
     sigma = np.diag([true["q"]] * 4 + [true["r"]] * 2)  # w (4,) on f, v (2,) on y
     sc = Scenario(two_link_arm(), (1.0, 1.0, 1.0, 1.0), 1e-3, t_final, "paper", sigma, torque)
     tr = simulate(sc, n_traj)
@@ -135,16 +136,17 @@ def main(argv=None):
     ap.add_argument("--plot", default="fit_noise.png", help="the loss curves' figure")
     args = ap.parse_args(argv)
     n_traj = 8 if args.quick else 50
-    t0 = time.perf_counter()
-    pend, pend_err = fit_pendulum(n_traj, 5 if args.quick else 200)
+    t0, c0 = time.perf_counter(), time.process_time()
+    pend, pend_err = fit_pendulum(n_traj, 5 if args.quick else 200,
+                                   steps=50 if args.quick else 400)
     arm, arm_err = fit_arm(n_traj, 3 if args.quick else 100, 0.2 if args.quick else 1.0)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     for name, errs, target in (("pendulum", pend_err, 0.10), ("arm", arm_err, 0.05)):
         worst = max(errs.values())
         line = ", ".join(f"{k} {100 * v:.2f}%" for k, v in errs.items())
         print(f"{name}: relative errors {line}; worst {100 * worst:.2f}% "
               f"({'within' if worst <= target else 'OUTSIDE'} {100 * target:.0f}%)")
-    print(f"total {seconds:.1f} s")
+    print(f"total {seconds:.1f} s wall, {cpu:.1f} s CPU")
 
     import matplotlib
 
