@@ -15,8 +15,8 @@
    R = r I2 and the friction p6 fitted from q, r and p6 off by factors 3, 1/3 and 1.5.
 
 Each fit prints its progress, the truth, the estimate and the relative errors; the loss curves
-(-log-likelihood per sample) are plotted to --plot. --quick: 8 trajectories and fewer
-iterations (the test suite's run; the accuracy targets are for the full run).
+(-log-likelihood per sample) are plotted to --plot. --quick: the pendulum only, 8 short
+trajectories, 5 iterations (the test suite's run; the accuracy targets are for the full run).
 """
 
 from __future__ import annotations
@@ -139,9 +139,12 @@ def main(argv=None):
     t0, c0 = time.perf_counter(), time.process_time()
     pend, pend_err = fit_pendulum(n_traj, 5 if args.quick else 200,
                                    steps=50 if args.quick else 400)
-    arm, arm_err = fit_arm(n_traj, 3 if args.quick else 100, 0.2 if args.quick else 1.0)
+    fits = [("pendulum", pend, pend_err, 0.10)]
+    if not args.quick:  # the arm's compilation alone is about a minute of CPU
+        arm, arm_err = fit_arm(n_traj, 100)
+        fits.append(("arm", arm, arm_err, 0.05))
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
-    for name, errs, target in (("pendulum", pend_err, 0.10), ("arm", arm_err, 0.05)):
+    for name, _, errs, target in fits:
         worst = max(errs.values())
         line = ", ".join(f"{k} {100 * v:.2f}%" for k, v in errs.items())
         print(f"{name}: relative errors {line}; worst {100 * worst:.2f}% "
@@ -153,15 +156,15 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for ax, res, title in zip(axes, (pend, arm), ("pendulum: Q, R", "arm: q, r, p6"),
-                              strict=True):
+    fig, axes = plt.subplots(1, len(fits), figsize=(4.5 * len(fits), 3.5), squeeze=False)
+    for ax, (name, res, _, _) in zip(axes[0], fits, strict=True):
         ax.plot(res.losses)
-        ax.set(title=title, xlabel="iteration", ylabel="-log-likelihood per sample")
+        ax.set(title={"pendulum": "pendulum: Q, R", "arm": "arm: q, r, p6"}[name],
+               xlabel="iteration", ylabel="-log-likelihood per sample")
     fig.tight_layout()
     fig.savefig(args.plot, dpi=100)
     print(f"loss curves: {args.plot}")
-    return pend_err, arm_err
+    return {name: errs for name, _, errs, _ in fits}
 
 
 if __name__ == "__main__":

@@ -44,5 +44,5 @@ def test_fit_noise_runs_quick(tmp_path):
     plot = tmp_path / "loss.png"
     proc = run_example("fit_noise.py", "--quick", "--plot", str(plot))
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "pendulum: relative errors" in proc.stdout and "arm: relative errors" in proc.stdout
+    assert "pendulum: relative errors" in proc.stdout
     assert plot.stat().st_size > 0

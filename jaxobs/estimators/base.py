@@ -9,6 +9,9 @@
 state carried to t_{k+1}. ``run`` scans it over a measurement sequence (N+1 samples) and returns
 x_hat (N+1, n); ``run_batched`` does the same for a batch of seeds, (S, N+1, n), by ``vmap``.
 Estimators with a faster batch layout provide their own batched runner, checked against this one.
+``ekf.KalmanFilter`` (EKF, IEKF, UKF) has the same shape with ``init``/``step`` as methods, its
+parameters (Q, R, P0, the model's arrays) pytree leaves; ``run(..., outputs=(...))`` asks an
+estimator for diagnostics keys (computed only when asked, for a ``KalmanFilter``).
 """
 
 from __future__ import annotations
