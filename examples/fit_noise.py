@@ -16,7 +16,8 @@
 
 Each fit prints its progress, the truth, the estimate and the relative errors; the loss curves
 (-log-likelihood per sample) are plotted to --plot. --quick: the pendulum only, 8 short
-trajectories, 5 iterations (the test suite's run; the accuracy targets are for the full run).
+trajectories, 5 Adam iterations (the test suite's run: L-BFGS's line search about doubles the
+compilation; the accuracy targets are for the full run).
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def pendulum_data(n_traj: int, steps: int, Q, R, seed: int = 0):
 
 
 def fit_pendulum(n_traj: int, max_iter: int, Q_true=np.diag([1e-4, 0.1]), R_true=1e-3,
-                 steps: int = 400):
+                 steps: int = 400, optimizer=None):
     Q_true, R_true = np.asarray(Q_true), np.atleast_2d(R_true)
     y, t = pendulum_data(n_traj, steps, jnp.asarray(Q_true), jnp.asarray(R_true))
     x0, P0 = jnp.array([np.pi / 2, 0.0]), 0.1 * jnp.eye(2)
@@ -79,8 +80,8 @@ def fit_pendulum(n_traj: int, max_iter: int, Q_true=np.diag([1e-4, 0.1]), R_true
 
     start = {"Q": 4 * Q_true, "R": R_true / 4}
     res = fit(loglik, start, y, kinds={"Q": "covariance", "R": "covariance"},
-              optimizer=optax.lbfgs(), max_iter=max_iter, rtol=1e-10, patience=5,
-              print_every=10)
+              optimizer=optax.lbfgs() if optimizer is None else optimizer, max_iter=max_iter,
+              rtol=1e-10, patience=5, print_every=10)
     Q, R = np.asarray(res.params["Q"]), np.asarray(res.params["R"])
     errors = {"Q (Frobenius)": np.linalg.norm(Q - Q_true) / np.linalg.norm(Q_true),
               "Q[0,0]": abs(Q[0, 0] / Q_true[0, 0] - 1), "Q[1,1]": abs(Q[1, 1] / Q_true[1, 1] - 1),
@@ -138,7 +139,8 @@ def main(argv=None):
     n_traj = 8 if args.quick else 50
     t0, c0 = time.perf_counter(), time.process_time()
     pend, pend_err = fit_pendulum(n_traj, 5 if args.quick else 200,
-                                   steps=50 if args.quick else 400)
+                                   steps=50 if args.quick else 400,
+                                   optimizer=optax.adam(0.05) if args.quick else None)
     fits = [("pendulum", pend, pend_err, 0.10)]
     if not args.quick:  # the arm's compilation alone is about a minute of CPU
         arm, arm_err = fit_arm(n_traj, 100)
