@@ -20,6 +20,10 @@ output's update at that sample (``mask`` in the ``Observation``: the update equa
 missing rows of y, h and R removed), and ``R`` (N+1, p, p), ``Q`` (N+1, n, n) give a
 covariance per sample (R_k updates with y_k; Q_k the step from t_k to t_{k+1}). Without them the
 step is traced exactly as before (the extra fields are None).
+
+``ekf.KalmanFilter`` (EKF, IEKF, UKF) has the same shape with ``init``/``step`` as methods, its
+parameters (Q, R, P0, the model's arrays) pytree leaves; ``run(..., outputs=(...))`` asks an
+estimator for diagnostics keys (computed only when asked, for a ``KalmanFilter``).
 """
 
 from __future__ import annotations
@@ -186,11 +190,33 @@ def check_x0(estimator: Estimator, x0_hat):
     return x0_hat
 
 
+def select_outputs(estimator, outputs):
+    """(estimator, keys): an estimator that computes ``outputs`` (its ``with_outputs`` when it
+    has one, e.g. ``ekf.KalmanFilter``) and the diagnostics keys to keep (None: all)."""
+    if outputs is None:
+        return estimator, None
+    keys = (outputs,) if isinstance(outputs, str) else tuple(outputs)
+    if hasattr(estimator, "with_outputs"):
+        estimator = estimator.with_outputs(keys)
+    return estimator, keys
+
+
+def pick(diagnostics, keys, name: str):
+    """The ``keys`` of a diagnostics dict (all of it for keys None)."""
+    if keys is None:
+        return diagnostics
+    missing = [k for k in keys if not isinstance(diagnostics, dict) or k not in diagnostics]
+    if missing:
+        have = tuple(diagnostics) if isinstance(diagnostics, dict) else ()
+        raise JaxobsError(f"outputs: expected keys of {name}'s diagnostics {have}, got {missing}")
+    return {k: diagnostics[k] for k in keys}
+
+
 @eqx.filter_jit
-def _run(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None):
+def _run(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None, keys=None):
     def body(state, obs):
         state, out = estimator.step(state, obs)
-        return state, out
+        return state, StepOutput(out.x_hat, pick(out.diagnostics, keys, estimator.name))
 
     _, out = jax.lax.scan(body, estimator.init(x0_hat), Observation(t, y, u, mask, R, Q))
     return EstimateResult(out.x_hat, out.diagnostics)
@@ -205,20 +231,25 @@ def run(
     *,
     R=None,
     Q=None,
+    outputs=None,
 ) -> EstimateResult:
     """Run ``estimator`` over one measurement sequence: x_hat (N+1, n). NaNs in y are skipped,
-    ``R`` (N+1, p, p) / ``Q`` (N+1, n, n) are per-sample covariances (module docstring)."""
+    ``R`` (N+1, p, p) / ``Q`` (N+1, n, n) are per-sample covariances (module docstring).
+
+    ``outputs``: the diagnostics keys to return (e.g. ("P", "loglik") of a Kalman-type filter,
+    ``ekf.OUTPUTS``); None: the estimator's defaults. What is not asked for is not computed."""
+    estimator, keys = select_outputs(estimator, outputs)
     y, u, t = check_measurements(estimator, y, u, t, batched=False)
     x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
     y, mask, R, Q = extras_for(estimator, y, t.shape[0], R=R, Q=Q)
-    return _run(estimator, x0, y, u, t, mask, R, Q)
+    return _run(estimator, x0, y, u, t, mask, R, Q, keys)
 
 
 @eqx.filter_jit
-def _run_batched(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None):
+def _run_batched(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None, keys=None):
     if mask is None:
-        return jax.vmap(lambda yy: _run(estimator, x0_hat, yy, u, t, None, R, Q))(y)
-    return jax.vmap(lambda yy, mm: _run(estimator, x0_hat, yy, u, t, mm, R, Q))(y, mask)
+        return jax.vmap(lambda yy: _run(estimator, x0_hat, yy, u, t, None, R, Q, keys))(y)
+    return jax.vmap(lambda yy, mm: _run(estimator, x0_hat, yy, u, t, mm, R, Q, keys))(y, mask)
 
 
 def run_batched(
@@ -230,10 +261,12 @@ def run_batched(
     *,
     R=None,
     Q=None,
+    outputs=None,
 ) -> EstimateResult:
     """Run over a batch of seeds with ``vmap``: x_hat (S, N+1, n); one input sequence (and one
-    ``R``, ``Q`` sequence, as ``run``) for all."""
+    ``R``, ``Q`` sequence, as ``run``) for all. ``outputs`` as in ``run``."""
+    estimator, keys = select_outputs(estimator, outputs)
     y, u, t = check_measurements(estimator, y, u, t, batched=True)
     x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
     y, mask, R, Q = extras_for(estimator, y, t.shape[0], R=R, Q=Q)
-    return _run_batched(estimator, x0, y, u, t, mask, R, Q)
+    return _run_batched(estimator, x0, y, u, t, mask, R, Q, keys)
