@@ -385,13 +385,15 @@ def ekf_cd(system, config: EKFConfig, *, outputs=None) -> KalmanFilter:
     return kalman_filter(system, config, ekf_cd_parts, "ekf-cd", outputs=outputs)
 
 
-def log_likelihood(estimator: KalmanFilter, y, t, u=None, x0_hat=None):
+def log_likelihood(estimator: KalmanFilter, y, t, u=None, x0_hat=None, *, R=None, Q=None):
     """The log-likelihood sum_k log N(r_k; 0, S_k) of y (N+1, p) -> (), or of a batch y
     (S, N+1, p) -> (S,) (one input sequence u (N+1, s) for all), under a Kalman-type filter
-    (``KalmanFilter``); differentiable in its leaves (Q, R, P0, the model's arrays) and x0_hat."""
+    (``KalmanFilter``); differentiable in its leaves (Q, R, P0, the model's arrays) and x0_hat.
+    A NaN in a concrete y is a missing output (its density left out); ``R`` (N+1, p, p), ``Q``
+    (N+1, n, n) per-sample covariances, as ``base.run``."""
     est = estimator.with_outputs(("loglik",))
     batched = jnp.ndim(y) == 3
-    res = (run_batched if batched else run)(est, y, t, u, x0_hat)
+    res = (run_batched if batched else run)(est, y, t, u, x0_hat, R=R, Q=Q)
     return jnp.sum(res.diagnostics["loglik"], axis=-1)
 
 

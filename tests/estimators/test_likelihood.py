@@ -237,3 +237,5 @@ def test_loglik_skips_a_missing_output(name, linear):
     assert abs(got["loglik"][4] - clean["loglik"][4]) > 1e-3  # the missing row did not count
     total = E.log_likelihood(est, y_nan, t, x0_hat=X0)
     np.testing.assert_allclose(total, np.sum(got["loglik"]), rtol=1e-12)
+    per_sample = E.log_likelihood(est, y_nan, t, x0_hat=X0, R=np.broadcast_to(R, (20, 2, 2)))
+    np.testing.assert_allclose(per_sample, total, rtol=1e-12)  # R_k = R: the same
