@@ -58,13 +58,14 @@ def spd_solve(S, B):
 
 def joseph_update(x, P, y, C, R):
     """The Kalman update of N(x (n,), P (n, n)) with y (p,) = C x + v, v ~ N(0, R), in Joseph
-    form: (x+, P+, innovation r (p,), NIS r^T S^-1 r ())."""
+    form: (x+, P+, innovation r (p,), NIS r^T S^-1 r (), innovation covariance S (p, p))."""
     r = y - C @ x
     PCt = P @ C.T
-    Sinv = spd_inverse(symmetric(C @ PCt + R))
+    S = symmetric(C @ PCt + R)
+    Sinv = spd_inverse(S)
     K, r, Sinv = stage((PCt @ Sinv, r, Sinv))
     L = jnp.eye(x.shape[0], dtype=x.dtype) - K @ C
-    return x + K @ r, symmetric(L @ P @ L.T + K @ R @ K.T), r, r @ Sinv @ r
+    return x + K @ r, symmetric(L @ P @ L.T + K @ R @ K.T), r, r @ Sinv @ r, S
 
 
 def masked_rows(mask, y, C, R):
@@ -76,3 +77,24 @@ def masked_rows(mask, y, C, R):
         return y, C, R
     m = mask.astype(y.dtype)
     return m * y, m[:, None] * C, m[:, None] * R * m[None, :] + jnp.diag(1.0 - m)
+
+
+def spd_logdet(S):
+    """log det S of a symmetric positive definite (p, p) matrix: closed form for p <= 2, the
+    Cholesky factor's diagonal otherwise."""
+    p = S.shape[0]
+    if p == 1:
+        return jnp.log(S[0, 0])
+    if p == 2:
+        return jnp.log(S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0])
+    L = jax.lax.linalg.cholesky(S, symmetrize_input=False)
+    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
+
+
+def gaussian_log_density(nis, S, mask=None):
+    """log N(r; 0, S) from the NIS r^T S^-1 r () and S (p, p):
+    -(NIS + log det S + p log 2 pi) / 2. ``mask`` (p,) bool: the density of the present outputs
+    only, p their number (S from ``masked_rows``: the missing rows' block is the identity, its
+    log det 0, their innovation 0)."""
+    p = S.shape[0] if mask is None else jnp.sum(mask.astype(S.dtype))
+    return -0.5 * (nis + spd_logdet(S) + p * jnp.log(2.0 * jnp.pi))

@@ -2,6 +2,7 @@
 ``base.run_batched``, ``run_seeds_last``): reversed or non-uniform t refused; a NaN output skipped
 (equal to the update without that row); R_k, Q_k equal to a loop of constant-covariance steps."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,13 +75,13 @@ def test_a_nan_output_is_skipped(name):
     got = run(FILTERS[name](full, cfg), y_nan, t, u, x0_hat=np.array([0.8, 0.0]))
     assert np.all(np.isfinite(got.x_hat))
 
-    steps = {k: jax.jit(FILTERS[name](pendulum((k,)), config(pendulum((k,)),
+    steps = {k: eqx.filter_jit(FILTERS[name](pendulum((k,)), config(pendulum((k,)),
                                                              cfg.R[k:k + 1, k:k + 1])).step)
              for k in (0, 1)}
     est = FILTERS[name](full, cfg)
     state, want = est.init(jnp.array([0.8, 0.0])), []
     for k in range(N1):
-        step, yk = jax.jit(est.step), y[k]
+        step, yk = eqx.filter_jit(est.step), y[k]
         if k in (3, 7):
             keep = 0 if k == 3 else 1
             step, yk = steps[keep], y[k, keep:keep + 1]
@@ -101,7 +102,7 @@ def test_a_missing_sample_is_a_prediction():
     est = E.ekf(model, cfg)
     got = run(est, y_nan, t, u).x_hat
     predict = E.discrete_predict(model, cfg)
-    state, step = est.init(jnp.zeros(2)), jax.jit(est.step)
+    state, step = est.init(jnp.zeros(2)), eqx.filter_jit(est.step)
     for k in range(4):
         state, out = step(state, Observation(t[k], jnp.asarray(y[k]), jnp.asarray(u[k])))
         np.testing.assert_allclose(got[k], out.x_hat, rtol=0, atol=1e-14)

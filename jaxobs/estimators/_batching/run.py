@@ -32,6 +32,7 @@ from jaxobs.estimators.base import (
     check_measurements,
     check_x0,
     extras_for,
+    pick,
 )
 
 
@@ -175,7 +176,8 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
     primitives that fall back to ``vmap`` (``entrywise.uncovered`` of the step, traced once).
     A step given per-sample extras (``Observation.mask`` (p, S), ``R``, ``Q`` shared by the
     seeds) runs under ``vmap`` over the seeds on the unpacked state: the same numbers, not the
-    entry-by-entry speed.
+    entry-by-entry speed. So does a filter whose leaves are traced (its parameters under
+    ``jax.grad`` / ``jax.vmap``): the state is then never packed.
     """
     def per_seed(state, y, u, t):
         return est.step(state, Observation(t, y, u))
@@ -214,9 +216,17 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
 
     cache: dict = {}
 
+    # traced leaves (the filter's parameters under jax.grad / jax.vmap / jit) cannot be folded
+    # into the entry-by-entry step: vmap over the seeds then, on the unpacked state
+    traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(est))
+
+    def packed() -> bool:
+        """Whether the carried state is the packed layout (CPU backend, untraced leaves)."""
+        return jax.default_backend() == "cpu" and not traced
+
     def pack(state, dtype):
-        """The seeds-last per-seed state as the carried state (packed on CPU)."""
-        if jax.default_backend() != "cpu":
+        """The seeds-last per-seed state as the carried state (packed on CPU, untraced)."""
+        if not packed():
             return state
         n_seeds = jax.tree_util.tree_leaves(state)[0].shape[-1]
         return layout_for(dtype)[1].pack(_flat_entries(
@@ -240,12 +250,12 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
     def step(state, obs):
         if obs.mask is not None or obs.R is not None or obs.Q is not None:
             return extras_step(state, obs)
-        if jax.default_backend() != "cpu":
+        if not packed():
             return vmapped_step(state, obs.y, obs.u, obs.t)
         return staged_step(raw, cache, state, obs.y, obs.u, obs.t)
 
     def state_of(state):
-        if jax.default_backend() != "cpu":
+        if not packed():
             return state
         layout = layout_for(state[0].dtype)[1]
         n_seeds = state[0].shape[-1]
@@ -254,6 +264,8 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
         return jax.tree_util.tree_unflatten(layout.treedef, [
             EW.array_of(e, n_seeds, d) for e, d in zip(leaves, layout.dtypes, strict=True)])
 
+    if notes is None and traced:
+        notes = ("step: traced parameters, vmap over the seeds",)
     if notes is None:  # traced once here, with the float64 layout
         found: set = set()
         layout_for(jnp.float64, found)
@@ -362,20 +374,29 @@ def run_seeds_last(
     diagnostics: bool = False,
     R=None,
     Q=None,
+    outputs=None,
 ) -> EstimateResult:
     """Run over a batch of seeds in the seeds-last layout: y (S, N+1, p) -> x_hat (S, N+1, n).
 
     ``u`` (N+1, s) is shared by every seed; None means no input (the model's input term is
     dropped, which is exact when the input is zero). ``diagnostics`` keeps the per-step
-    diagnostics, (S, N+1, ...), otherwise they are not computed. Each seed's numbers do not
-    depend on the other seeds of the batch (run a large study in chunks of seeds). NaNs in y
-    and per-sample ``R`` (N+1, p, p), ``Q`` (N+1, n, n) as ``base.run`` (the step then runs
+    diagnostics, (S, N+1, ...), otherwise they are not computed. ``outputs``: the diagnostics
+    keys to keep (implies ``diagnostics``); the estimator computes those it was derived with
+    (e.g. ``ekf_seeds_last(system, config, outputs=("P", "loglik"))``). Each seed's numbers do
+    not depend on the other seeds of the batch (run a large study in chunks of seeds). NaNs in
+    y and per-sample ``R`` (N+1, p, p), ``Q`` (N+1, n, n) as ``base.run`` (the step then runs
     under ``vmap`` over the seeds).
     """
     no_input = u is None
     y, u, t = check_measurements(est, y, u, t, batched=True)
     x0 = check_x0(est, np.zeros(est.n_states) if x0_hat is None else x0_hat)
     y, mask, R, Q = extras_for(est, y, t.shape[0], R=R, Q=Q)
+    keys = None if outputs is None else ((outputs,) if isinstance(outputs, str)
+                                         else tuple(outputs))
+    keep = diagnostics or keys is not None
     if mask is None and R is None and Q is None:
-        return _run(est, x0, y, None if no_input else u, t, diagnostics)
-    return _run(est, x0, y, None if no_input else u, t, diagnostics, (mask, R, Q))
+        res = _run(est, x0, y, None if no_input else u, t, keep)
+    else:
+        res = _run(est, x0, y, None if no_input else u, t, keep, (mask, R, Q))
+    return res if keys is None else EstimateResult(res.x_hat, pick(res.diagnostics, keys,
+                                                                   est.name))
