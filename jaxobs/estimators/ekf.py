@@ -1,6 +1,10 @@
 """Extended Kalman filters: the continuous-time (Kalman-Bucy) EKF and a continuous-discrete EKF.
 
-Both filter x' = f(x, u) + w, y_k = C x_k + v_k with Jacobians F = df/dx from ``jax.jacfwd``.
+Both filter x' = f(x, u) + w, y_k = h(x_k, u_k) + v_k (any model of the ``systems.model``
+protocol: a linear output C x updates in Joseph form, a measurement function by the extended
+update, ``updates.measurement_update``) with Jacobians from ``jax.jacfwd``. ``ekf`` also takes a
+discrete-time model x_{k+1} = F(x_k, u_k) (its Q then the per-step covariance); ``ekf_cd``
+needs a continuous one.
 
 **Noise statistics** (``EKFConfig``): ``Q`` is the process-noise *intensity* (covariance per unit
 time) and ``R`` the measurement covariance *per sample*. How they map between conventions
