@@ -40,6 +40,15 @@ def scenario_from_args(args, *, noise_choices=("paper", "sde", "none")):
         raise JaxobsError(msg) from None
 
 
+def add_initial_state_arguments(p: argparse.ArgumentParser, *, p0_default: str = "I") -> None:
+    """``--x0-hat`` and ``--P0``, the initial estimate and covariance of a filter run."""
+    p.add_argument("--x0-hat", default=None, metavar="V1,V2,...",
+                   help="initial estimate, one number per state (default 0)")
+    p.add_argument("--P0", default=None, metavar="P",
+                   help="initial covariance: a number (times I), n diagonal entries, or n*n "
+                        f"entries row by row (default {p0_default})")
+
+
 def check_writable(path: str | os.PathLike, what: str = "--out") -> Path:
     """Fail before any work if ``path`` cannot be written."""
     path = Path(path)

@@ -22,6 +22,7 @@ from jaxobs._validation import JaxobsError
 def add_arguments(p):
     import argparse
 
+    from jaxobs.commands._common import add_initial_state_arguments
     from jaxobs.study.montecarlo import ESTIMATORS
 
     p.description = __doc__.strip()  # the whole docstring: usage, conventions, file formats
@@ -40,11 +41,7 @@ def add_arguments(p):
     p.add_argument("--design", default=None, metavar="FILE",
                    help="design JSON for nlpv (`jaxobs design --out`); default: Theorem 1 with "
                         "gains bounded by 100, computed on the fly (the arm only)")
-    p.add_argument("--x0-hat", default=None, metavar="V1,V2,...",
-                   help="initial estimate, one number per state (default 0)")
-    p.add_argument("--P0", default=None, metavar="P",
-                   help="initial covariance: a number (times I), n diagonal entries, or n*n "
-                        "entries row by row (default I; mhe: the inverse of its prior weight)")
+    add_initial_state_arguments(p, p0_default="I; mhe: the inverse of its prior weight")
     p.add_argument("--variance", type=float, default=None,
                    help="noise variance of the filter's model (default: the factory's Scenario, "
                         "1 for a bare system, 0.1 for the arm)")

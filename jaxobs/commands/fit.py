@@ -26,6 +26,8 @@ FILTERS = ("ekf", "ekf-cd", "iekf", "ukf")
 def add_arguments(p):
     import argparse
 
+    from jaxobs.commands._common import add_initial_state_arguments
+
     p.description = __doc__.strip()
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("--system", default=None, metavar="MODULE:FACTORY",
@@ -36,11 +38,7 @@ def add_arguments(p):
     p.add_argument("--params", required=True, metavar="NAMES",
                    help="the covariances to learn: a comma-separated subset of Q,R,P0")
     p.add_argument("--estimator", default="ekf", choices=FILTERS, help="the filter")
-    p.add_argument("--x0-hat", default=None, metavar="V1,V2,...",
-                   help="initial estimate, one number per state (default 0)")
-    p.add_argument("--P0", default=None, metavar="P",
-                   help="initial covariance: a number (times I), n diagonal entries or n*n "
-                        "entries (default I)")
+    add_initial_state_arguments(p)
     p.add_argument("--variance", type=float, default=None,
                    help="noise variance the starting Q, R follow (as jaxobs estimate)")
     p.add_argument("--max-iter", type=int, default=500, help="iterations at most")
