@@ -1,6 +1,25 @@
+import os
+
+import jax
 import pytest
 
 import jaxobs  # noqa: F401  (float64 on)
+
+
+def pytest_configure(config):
+    """One persistent XLA compilation cache for the whole run (both xdist workers and the
+    subprocesses tests start): the suite is compile-bound, and many tests compile the same
+    study stages (the arm's EKF, the NLPV observer, ...) with the same shapes. A clean checkout
+    starts with an empty cache, under .pytest_cache/; set JAX_COMPILATION_CACHE_DIR to choose
+    another place, or to an empty string to run without it."""
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ and getattr(config, "cache", None):
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = str(config.cache.mkdir("jax-compilation"))
+    where = os.environ.get("JAX_COMPILATION_CACHE_DIR", "")
+    if where:
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
 
 # A user's own system module, as `jaxobs estimate --system` / `[system] factory` import it.
 USER_PENDULUM = '''
