@@ -3,7 +3,18 @@
 Both generators: "philox" (the default, ``jaxobs.random``) and "threefry" (the earlier
 ``jax.random`` path). Baseline in the same run: the same Euler recursion in NumPy, vectorised
 over seeds with a Python loop over time (what a hand-written study script does), timed on the
-first 1500 steps.
+first 1500 steps, each repeat right after the two jaxobs runs of the same repeat. Each side is
+timed in wall-clock time and in process CPU time (the sum over the process's threads: on a
+shared machine the CPU time ratio moves less with the load than the wall-clock one), and the
+load average is printed beside them.
+
+Where the time goes (issue 19, measured by removing one part at a time from the philox path,
+1000 seeds x 3000 steps, process CPU time on the 2-core machine under a load average of ~10):
+the Euler steps of the arm ~37 ns per seed-step, the normal draws (three Philox2x32-10 words
+and Box-Muller pairs per step) ~42, stacking each block's states ~20, and writing the
+seeds-first (S, N+1, n) and (S, N+1, p) results ~60, of which ~15-45 is what filling 48 fresh
+bytes per seed-step costs here at all (page faults on new memory and the memory bus, measured by
+materialising an array of ones of the same size). The numpy baseline stores no trajectory.
 
     python benchmarks/simulate.py [--seeds 1000] [--repeats 3]
 """
@@ -11,6 +22,7 @@ first 1500 steps.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -20,11 +32,12 @@ from jaxobs.simulate import paper_scenario, simulate
 from jaxobs.systems.two_link_arm import ArmParams
 
 
-def numpy_euler(seeds: int, steps: int, dt: float = 1e-3) -> float:
+def numpy_euler(seeds: int, steps: int, dt: float = 1e-3) -> tuple[float, float]:
+    """(wall, process CPU) seconds of ``steps`` Euler steps of the arm for ``seeds`` seeds."""
     p = ArmParams()
     rng = np.random.default_rng(0)
     x = np.ones((seeds, 4))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         w = rng.normal(size=(seeds, 6)) * np.sqrt(0.1)
         q1, q2, dq1, dq2 = x.T
@@ -36,7 +49,7 @@ def numpy_euler(seeds: int, steps: int, dt: float = 1e-3) -> float:
         dd2 = (-p.p2 * c * g1 + p.p1 * g2) / h
         f = np.stack([dq1, dq2, dd1, dd2], axis=1)
         x = x + dt * (f + w[:, :4])
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def main() -> None:
@@ -44,27 +57,34 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    def timed(generator: str) -> float:
-        sc = paper_scenario(generator=generator)
+    scenarios = {g: paper_scenario(generator=g) for g in ("philox", "threefry")}
+    for sc in scenarios.values():
         simulate(sc, args.seeds).x.block_until_ready()  # compile
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            simulate(sc, args.seeds).x.block_until_ready()
-            times.append(time.perf_counter() - t0)
-        return float(np.median(times))
 
+    def timed(sc) -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
+        simulate(sc, args.seeds).x.block_until_ready()
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    load0 = os.getloadavg()[0]
     n = paper_scenario().n_steps
-    med = {g: timed(g) for g in ("philox", "threefry")}
     base_steps = n // 10
-    base = [numpy_euler(args.seeds, base_steps) for _ in range(args.repeats)]
-    np_ns = np.median(base) / (args.seeds * base_steps) * 1e9
-    print(f"seeds={args.seeds} steps={n} (paper convention, float64)")
+    runs: dict = {"numpy": [], **{g: [] for g in scenarios}}
+    for _ in range(args.repeats):  # interleaved, so that every side sees the same load
+        for g, sc in scenarios.items():
+            runs[g].append(timed(sc))
+        runs["numpy"].append(numpy_euler(args.seeds, base_steps))
+    med = {g: np.median(v, axis=0) for g, v in runs.items()}  # (wall, cpu) seconds
+    np_ns = med.pop("numpy") / (args.seeds * base_steps) * 1e9
+    print(f"seeds={args.seeds} steps={n} (paper convention, float64); load average "
+          f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end, {os.cpu_count()} CPUs")
     for g, sec in med.items():
         ns = sec / (args.seeds * n) * 1e9
-        print(f"jaxobs.simulate {g:8s}: {ns:8.1f} ns/seed-step  (median of {args.repeats}, "
-              f"{sec:.2f} s total; {np_ns / ns:.2f}x the numpy baseline)")
-    print(f"numpy baseline          : {np_ns:8.1f} ns/seed-step  ({base_steps} steps)")
+        print(f"jaxobs.simulate {g:8s}: wall {ns[0]:7.1f} ns/seed-step ({np_ns[0] / ns[0]:.2f}x "
+              f"numpy), process CPU {ns[1]:7.1f} ({np_ns[1] / ns[1]:.2f}x numpy)  [median of "
+              f"{args.repeats}, {sec[0]:.2f} s wall]")
+    print(f"numpy baseline          : wall {np_ns[0]:7.1f} ns/seed-step, process CPU "
+          f"{np_ns[1]:7.1f}  ({base_steps} steps)")
 
 
 if __name__ == "__main__":
