@@ -7,9 +7,10 @@ do not depend on the device count. On one device these functions are the identit
 Across processes (hosts, or several processes on one host): ``initialize`` starts
 ``jax.distributed`` from explicit flags (coordinator, process count and id) or from a cluster's
 environment (SLURM, Open MPI, ...: ``jax.distributed.initialize``'s own detection). The Monte Carlo
-driver then gives process i the chunks of seeds i, i+P, i+2P, ... (``process_chunks``: each chunk
-holds exactly the seeds it holds in a one-process run, so every number is the same bit for bit),
-and ``gather_chunks`` collects the per-seed errors (S x windows x n floats) on every process with
+driver (``jaxobs montecarlo``, and each estimator row of ``jaxobs reproduce``) then gives process i
+the chunks of seeds i, i+P, i+2P, ... (``process_chunks``: each chunk holds exactly the seeds it
+holds in a one-process run, so every number is the same bit for bit), and ``gather_chunks``
+collects the per-seed errors (S x windows x n floats) on every process with
 ``multihost_utils.process_allgather``; process 0 writes the results. On the CPU backend the
 collectives go through gloo (``jax_cpu_collectives_implementation``); on GPU that setting is left
 alone (NCCL). See docs/distributed.md for a SLURM and a multi-GPU launch.
@@ -85,6 +86,19 @@ def _cpu_platform() -> bool:
         return platforms.split(",")[0].strip() == "cpu"
     plugins = ("jax_cuda12_plugin", "jax_cuda13_plugin", "jax_rocm60_plugin", "libtpu")
     return not any(importlib.util.find_spec(m) for m in plugins)
+
+
+def add_process_arguments(p, what: str = "the seeds") -> None:
+    """The flags of ``initialize`` on an argparse parser: --coordinator, --num-processes,
+    --process-id (``what``: what the processes share, for the help text)."""
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help=f"run as one of several processes (jax.distributed) sharing {what}: "
+                        "the address of process 0; with --num-processes and --process-id. "
+                        "Without them a cluster's environment (SLURM, Open MPI) is detected")
+    p.add_argument("--num-processes", type=int, default=None, metavar="N",
+                   help="number of processes (with --coordinator)")
+    p.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process's index 0..N-1 (with --coordinator); process 0 writes")
 
 
 def initialize(coordinator: str | None = None, num_processes: int | None = None,

@@ -57,6 +57,9 @@ CLI_CASES = [
     (["reproduce", "--out", "{tmp}/file"], "--out"),
     (["reproduce", "--config", "{tmp}/missing.toml", "--out", "{tmp}/r"], "--config"),
     (["reproduce", "--config", "{tmp}", "--out", "{tmp}/r"], "--config"),
+    (["reproduce", "--chunk", "0", "--out", "{tmp}/r"], "--chunk"),
+    (["reproduce", "--coordinator", "localhost", "--num-processes", "2", "--process-id", "0",
+      "--out", "{tmp}/r"], "--coordinator"),
     (["nonsense"], "nonsense"),
 ]
 # study files (`reproduce --config`): the key as written in the file

@@ -1,5 +1,5 @@
-"""Monte Carlo across two local CPU processes (jax.distributed, gloo collectives): the same
-statistics and per-seed errors, bit for bit, as one process."""
+"""Monte Carlo and reproduce across two local CPU processes (jax.distributed, gloo collectives):
+the same statistics and per-seed errors, bit for bit, as one process."""
 
 import json
 import os
@@ -25,14 +25,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_give_the_statistics_of_one(tmp_path):
+def run_two(args, out_of) -> None:
+    """``jaxobs *args`` as processes 0 and 1 of a local jax.distributed job; ``out_of(i)``: the
+    arguments naming process i's outputs."""
     port = free_port()
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
            "JAX_PLATFORMS": "cpu"}
     procs = [subprocess.Popen(
-        [sys.executable, "-m", "jaxobs", *ARGS, "--coordinator", f"127.0.0.1:{port}",
-         "--num-processes", "2", "--process-id", str(i), "--out", str(tmp_path / f"p{i}.json"),
-         "--save-per-seed", str(tmp_path / f"p{i}.npz")],
+        [sys.executable, "-m", "jaxobs", *args, "--coordinator", f"127.0.0.1:{port}",
+         "--num-processes", "2", "--process-id", str(i), *out_of(i)],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
     try:
         outs = [p.communicate(timeout=240) for p in procs]
@@ -40,6 +41,11 @@ def test_two_processes_give_the_statistics_of_one(tmp_path):
         for p in procs:
             p.kill()
     assert [p.returncode for p in procs] == [0, 0], outs
+
+
+def test_two_processes_give_the_statistics_of_one(tmp_path):
+    run_two(ARGS, lambda i: ["--out", str(tmp_path / f"p{i}.json"),
+                             "--save-per-seed", str(tmp_path / f"p{i}.npz")])
     assert main([*ARGS, "--out", str(tmp_path / "one.json"),
                  "--save-per-seed", str(tmp_path / "one.npz")]) == 0
     two, one = (json.loads((tmp_path / f).read_text()) for f in ("p0.json", "one.json"))
@@ -50,6 +56,38 @@ def test_two_processes_give_the_statistics_of_one(tmp_path):
     assert a["errors"].shape == (5, 1, 4)
     np.testing.assert_array_equal(a["errors"], b["errors"])
     np.testing.assert_array_equal(a["seeds"], b["seeds"])
+
+
+STUDY = """
+estimators = ["ekf"]
+figures = false
+[seeds]
+count = 5
+single_run = 3
+[design]
+methods = []
+sweep = []
+[scenario]
+t_final = 0.3
+windows = [[0.0, 0.3], [0.1, 0.3]]
+"""
+
+
+def test_reproduce_on_two_processes_gives_the_table_of_one(tmp_path):
+    # 5 seeds in chunks of 2: process 0 runs seeds 0-1 and 4, process 1 seeds 2-3
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(STUDY)
+    args = ["reproduce", "--config", str(cfg), "--chunk", "2"]
+    run_two(args, lambda i: ["--out", str(tmp_path / f"p{i}")])
+    assert main([*args, "--out", str(tmp_path / "one")]) == 0
+    assert not (tmp_path / "p1").exists()  # process 0 writes
+    two, one = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("p0", "one"))
+    assert two["processes"] == 2 and one["processes"] == 1
+    (r2,), (r1,) = two["table2"], one["table2"]
+    for key in ("windows", "per_seed", "diverged_seeds", "single_run"):
+        assert r2[key] == r1[key], key
+    assert (tmp_path / "p0" / "table2.csv").read_text() == (tmp_path / "one" /
+                                                            "table2.csv").read_text()
 
 
 def test_initialize_flags():

@@ -36,6 +36,7 @@ from jaxobs.commands._common import (
 
 
 def add_arguments(p):
+    from jaxobs.parallel import add_process_arguments
     from jaxobs.study.montecarlo import DEFAULT_CHUNK, ESTIMATORS
 
     p.add_argument("--estimator", required=True, choices=sorted(ESTIMATORS),
@@ -73,14 +74,7 @@ def add_arguments(p):
                    help="simulate, estimate and compute the errors as three steps per chunk "
                         "(the JSON then times each) instead of one fused pass (ekf, ekf-cd, ukf, "
                         "iekf on paper noise); the numbers agree to rounding")
-    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help="run as one of several processes (jax.distributed): the address of "
-                        "process 0; with --num-processes and --process-id. Without them a "
-                        "cluster's environment (SLURM, Open MPI) is detected")
-    p.add_argument("--num-processes", type=int, default=None, metavar="N",
-                   help="number of processes (with --coordinator)")
-    p.add_argument("--process-id", type=int, default=None, metavar="I",
-                   help="this process's index 0..N-1 (with --coordinator); process 0 writes")
+    add_process_arguments(p)
     p.add_argument("--out", required=True, help="output JSON file")
 
 

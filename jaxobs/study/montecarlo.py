@@ -263,12 +263,15 @@ def prepare_estimator(name: str, scenario, t, u=None, *, design=None, study=None
 
 def run_estimator_on_truth(name: str, scenario, t, y, u=None, *, design=None, study=None,
                            chunk: int | None = DEFAULT_CHUNK,
-                           progress: Callable[[int, int], None] | None = None, **options):
+                           progress: Callable[[int, int], None] | None = None, chunk_ids=None,
+                           **options):
     """Run the registered estimator ``name`` on measurements y (S, N+1, p) of ``scenario``.
 
     Returns (t_hat (M,), x_hat (S, M, n) numpy, extra dict with ``estimator_seconds``).
     ``study`` (a ``StudyConfig``) supplies settings such as the EKF's noise statistics;
     ``options`` go to the estimator; ``progress(done, total)`` after each chunk of seeds.
+    ``chunk_ids``: run only these chunks (y[c*chunk:(c+1)*chunk]; default all); then x_hat is a
+    list, one array per chunk run (``parallel.gather_chunks``).
     """
     y = jnp.asarray(y)
     if y.ndim != 3:
@@ -277,15 +280,20 @@ def run_estimator_on_truth(name: str, scenario, t, y, u=None, *, design=None, st
     chunk = n_seeds if chunk is None else min(int(chunk), n_seeds)
     prepared = prepare_estimator(name, scenario, t, u, design=design, study=study, chunk=chunk,
                                  **options)
-    parts, seconds, t_hat = [], 0.0, None
-    for start in range(0, n_seeds, chunk):
+    parts, seconds, t_hat, done = [], 0.0, None, 0
+    everything = chunk_ids is None
+    chunk_ids = range(-(-n_seeds // chunk)) if everything else chunk_ids
+    total = sum(len(range(c * chunk, min((c + 1) * chunk, n_seeds))) for c in chunk_ids)
+    for c in chunk_ids:
         r0 = time.perf_counter()
-        t_hat, x_hat = prepared.run(y[start:start + chunk])
+        t_hat, x_hat = prepared.run(y[c * chunk:(c + 1) * chunk])
         seconds += time.perf_counter() - r0
         parts.append(np.asarray(x_hat))
+        done += parts[-1].shape[0]
         if progress is not None:
-            progress(min(start + chunk, n_seeds), n_seeds)
-    return t_hat, np.concatenate(parts), {**prepared.extra, "estimator_seconds": seconds}
+            progress(done, total)
+    x_hat = np.concatenate(parts) if everything else parts
+    return t_hat, x_hat, {**prepared.extra, "estimator_seconds": seconds}
 
 
 def default_windows(t_final: float) -> tuple[tuple[float, float], ...]:

@@ -7,6 +7,9 @@ configuration, package versions, seeds, stage timings), the figures (PNG and PDF
 manifest.json, written last (``jaxobs.study.output``): the files are staged and moved into place
 only when the run is complete, so an interrupted or killed run leaves an earlier result intact.
 A first Ctrl-C stops the run at the next stage or chunk of seeds (``jaxobs._signals``).
+Across processes (``parallel.initialize`` before) every process runs every stage, but each
+estimator row only on its share of the chunks of seeds, the per-seed errors gathered
+(``stages.run_row``); the caller lets process 0 write (``commands.reproduce``).
 """
 
 from __future__ import annotations
@@ -101,15 +104,17 @@ def stage_count(cfg: StudyConfig) -> int:
 
 
 def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
-              progress: Callable[[str], None] = print) -> dict[str, Any]:
+              progress: Callable[[str], None] = print, chunk: int | None = None) -> dict[str, Any]:
     """Run the study ``cfg`` and write its outputs to ``out_dir``; returns the results dict.
 
     The outputs appear in ``out_dir`` only when the run completes (see the module docstring).
+    ``chunk``: seeds per chunk of the estimator rows (``stages.run_row``); across processes
+    (``parallel.initialize`` first) each process runs its share of every row's chunks.
     """
     out = check_output_dir(out_dir)
     files = ResultSet(out)
     try:
-        results = _run_stages(cfg, files, progress)
+        results = _run_stages(cfg, files, progress, chunk)
         manifest = files.commit(_jsonable(results["config"]))
     except BaseException:
         files.abandon()
@@ -123,7 +128,7 @@ def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
     return results
 
 
-def _run_stages(cfg: StudyConfig, files: ResultSet, progress) -> dict[str, Any]:
+def _run_stages(cfg: StudyConfig, files: ResultSet, progress, chunk=None) -> dict[str, Any]:
     from jaxobs.design.io import save_design
     from jaxobs.metrics import window_label
     from jaxobs.study import stages
@@ -138,6 +143,7 @@ def _run_stages(cfg: StudyConfig, files: ResultSet, progress) -> dict[str, Any]:
         "config": cfg.to_json(),
         "versions": package_versions(),
         "devices": [str(d) for d in jax.local_devices()],
+        "processes": jax.process_count(),
         "command": " ".join(sys.argv),
     }
     scenario = stages.scenario_for(cfg)
@@ -193,7 +199,8 @@ def _run_stages(cfg: StudyConfig, files: ResultSet, progress) -> dict[str, Any]:
     for row in row_list:
         name = f"estimator {row.label}"
         res = log.run(name, lambda r=row: stages.run_row(cfg, r, scenario, truth, designs,
-                                                           windows, progress=log.chunk_done))
+                                                           windows, progress=log.chunk_done,
+                                                           chunk=chunk))
         if res is None:
             rows.append({"row": row.key, "label": row.label, "status": "failed: "
                          + log.failures[name], "seeds": row.seeds})

@@ -305,11 +305,14 @@ def theta_outside(design, y) -> dict:
 
 
 def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
-            windows, progress=None) -> tuple[dict, dict]:
+            windows, progress=None, chunk: int | None = None) -> tuple[dict, dict]:
     """Run one estimator row over its seeds: (Table 2 summary dict, seed single-run arrays);
-    ``progress(done, total)`` after each chunk of seeds."""
-    from jaxobs.metrics import error_summary
-    from jaxobs.study.montecarlo import run_estimator_on_truth
+    ``progress(done, total)`` after each chunk of ``chunk`` seeds (default
+    ``montecarlo.DEFAULT_CHUNK``). Across processes (``parallel.initialize``) each process runs
+    its chunks (``parallel.process_chunks``) and the per-seed errors are gathered
+    (``gathered_summary``): every process returns the numbers of a one-process run."""
+    from jaxobs.parallel import process_chunks
+    from jaxobs.study.montecarlo import DEFAULT_CHUNK, run_estimator_on_truth
 
     t0 = time.perf_counter()
     if row.key in SHARED_ROWS:  # the paper's NLPV-section noise, same seeds
@@ -329,15 +332,19 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
     name = "nlpv" if row.key.startswith("nlpv") else row.key
     if row.key.startswith("mhe"):
         name = "mhe"
-    t_hat, x_hat, extra = run_estimator_on_truth(
+    chunk = min(chunk or DEFAULT_CHUNK, row.seeds)
+    n_chunks = -(-row.seeds // chunk)
+    mine = process_chunks(n_chunks)
+    # a process with no chunk of this row runs chunk 0 for the grid and contributes nothing
+    t_hat, parts, extra = run_estimator_on_truth(
         name, scenario, truth.t, y, truth.u, design=design, study=cfg, progress=progress,
-        **options)
+        chunk=chunk, chunk_ids=mine or [0], **options)
+    s0 = cfg.seeds.single_run
+    summary, x_hat0 = gathered_summary(truth.t, x, t_hat, parts if mine else [], mine, chunk,
+                                       n_chunks, windows, s0)
     idx = np.searchsorted(np.asarray(truth.t), np.asarray(t_hat) - 1e-12)
-    xt = np.asarray(x)[:, idx]
-    summary = error_summary(np.asarray(t_hat), xt, np.asarray(x_hat), windows)
     seconds = time.perf_counter() - t0
     steps = len(t_hat) - 1
-    s0 = cfg.seeds.single_run
     out = {
         "row": row.key, "label": row.label, "status": "ok", "seeds": row.seeds,
         "system": scenario.system.name, "state_names": list(scenario.system.state_names),
@@ -352,9 +359,42 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
     if design is not None:
         out["design"] = {**extra.get("design", {}), "row_design": design.method}
         out["theta_y_outside_box"] = theta_outside(design, y)
-    single = {"t": np.asarray(t_hat), "x_hat": np.asarray(x_hat[s0]), "x": xt[s0],
+    single = {"t": np.asarray(t_hat), "x_hat": x_hat0, "x": np.asarray(x[s0])[idx],
               "t_truth": np.asarray(truth.t), "x_truth": np.asarray(truth.x[s0])}
     return out, single
+
+
+def gathered_summary(t, x, t_hat, parts: list, chunk_ids, chunk: int, n_chunks: int, windows,
+                     s0: int) -> tuple[dict, np.ndarray]:
+    """``metrics.error_summary`` of a row over all its seeds, from this process's chunks:
+    ``parts[j]`` is x_hat (k, M, n) of chunk ``chunk_ids[j]`` (seeds c*chunk.., truth x (S, N+1,
+    n) on the grid t, estimates on t_hat). Each chunk's per-seed errors are computed here and
+    gathered from every process (``parallel.gather_chunks``); so is x_hat (M, n) of seed ``s0``.
+    Returns (the summary dict, that x_hat)."""
+    from jaxobs.metrics import diverged_seeds, l2_error, seed_statistics, window_label
+    from jaxobs.parallel import gather_chunks
+
+    idx = np.searchsorted(np.asarray(t), np.asarray(t_hat) - 1e-12)
+    t_hat = np.asarray(t_hat)
+    errs, bad, own = [], [], []
+    for c, x_hat in zip(chunk_ids, parts, strict=True):
+        xt = np.asarray(x[c * chunk:(c + 1) * chunk])[:, idx]
+        with np.errstate(invalid="ignore", over="ignore"):
+            errs.append(np.stack([l2_error(t_hat, xt, x_hat, w) for w in windows], axis=1))
+        bad.append(diverged_seeds(xt, x_hat))
+        own.append(x_hat[s0 - c * chunk:][:1] if c == s0 // chunk else x_hat[:0])
+    n = np.shape(x)[-1]
+    errs = gather_chunks(errs, n_chunks, (len(windows), n))
+    bad = gather_chunks(bad, n_chunks, dtype=bool)
+    x_hat0 = gather_chunks(own, n_chunks, (len(t_hat), n))[0]
+    out: dict = {"windows": {}, "per_seed": {}}
+    for i, w in enumerate(windows):
+        e = np.ascontiguousarray(errs[:, i])
+        out["windows"][window_label(w)] = seed_statistics(e, bad).to_json()
+        out["per_seed"][window_label(w)] = e
+    out["diverged"] = int(bad.sum())
+    out["diverged_seeds"] = np.flatnonzero(bad).tolist()
+    return out, x_hat0
 
 
 # ----------------------------------------------------------------------------- figures
