@@ -14,7 +14,10 @@ the Euler steps of the arm ~37 ns per seed-step, the normal draws (three Philox2
 and Box-Muller pairs per step) ~42, stacking each block's states ~20, and writing the
 seeds-first (S, N+1, n) and (S, N+1, p) results ~60, of which ~15-45 is what filling 48 fresh
 bytes per seed-step costs here at all (page faults on new memory and the memory bus, measured by
-materialising an array of ones of the same size). The numpy baseline stores no trajectory.
+materialising an array of ones of the same size). ``perf record`` of 25 such runs (after one
+compile): 50% of the samples in XLA's generated code, 17% in the kernel (page faults on the
+fresh result buffers, each above malloc's mmap threshold, and their unmapping), the rest mostly
+the compilation. The numpy baseline stores no trajectory.
 
     python benchmarks/simulate.py [--seeds 1000] [--repeats 3]
 """
