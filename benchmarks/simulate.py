@@ -3,7 +3,7 @@
 Both generators: "philox" (the default, ``jaxobs.random``) and "threefry" (the earlier
 ``jax.random`` path). Baseline in the same run: the same Euler recursion in NumPy, vectorised
 over seeds with a Python loop over time (what a hand-written study script does), timed on the
-first 1500 steps, each repeat right after the two jaxobs runs of the same repeat. Each side is
+first 1500 steps, each repeat right after the philox run of the same repeat. Each side is
 timed in wall-clock time and in process CPU time (the sum over the process's threads: on a
 shared machine the CPU time ratio moves less with the load than the wall-clock one), and the
 load average is printed beside them.
@@ -66,7 +66,10 @@ def main() -> None:
 
     def timed(sc) -> tuple[float, float]:
         t0, c0 = time.perf_counter(), time.process_time()
-        simulate(sc, args.seeds).x.block_until_ready()
+        traj = simulate(sc, args.seeds)
+        traj.x.block_until_ready()
+        for a in (traj.x, traj.y):  # freeing 720 MB is part of the cost (and must not fall
+            a.delete()              # into the numpy side's window)
         return time.perf_counter() - t0, time.process_time() - c0
 
     load0 = os.getloadavg()[0]
@@ -74,9 +77,12 @@ def main() -> None:
     base_steps = n // 10
     runs: dict = {"numpy": [], **{g: [] for g in scenarios}}
     for _ in range(args.repeats):  # interleaved, so that every side sees the same load
-        for g, sc in scenarios.items():
-            runs[g].append(timed(sc))
+        runs["philox"].append(timed(scenarios["philox"]))
         runs["numpy"].append(numpy_euler(args.seeds, base_steps))
+        # threefry after numpy: the kernel time of freeing a threefry run's buffers landed in
+        # the window of a numpy loop run right after it (+53 ns per seed-step of system time,
+        # measured), which made the numpy side look up to 2x slower than alone
+        runs["threefry"].append(timed(scenarios["threefry"]))
     med = {g: np.median(v, axis=0) for g, v in runs.items()}  # (wall, cpu) seconds
     np_ns = med.pop("numpy") / (args.seeds * base_steps) * 1e9
     print(f"seeds={args.seeds} steps={n} (paper convention, float64); load average "
