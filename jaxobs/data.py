@@ -2,7 +2,9 @@
 
 CSV: a header row naming ``t``, the outputs (any names, in order) and optionally the inputs
 (``u1..us`` or the system's input names); one row per sample, every cell a number; lines
-starting with ``#`` before the header are comments.
+starting with ``#`` before the header are comments. An output cell that is empty or ``nan`` is a
+missing sample of that output (the Kalman-type filters skip its update; the other outputs of the
+row are used); ``t`` and the inputs must be complete, and no output may be missing everywhere.
 
     t,y1,y2
     0.000,1.02,0.97
@@ -11,7 +13,8 @@ starting with ``#`` before the header are comments.
 NPZ: arrays ``t`` (N+1,), ``y`` (N+1, p) or (S, N+1, p) for S series, optional ``u`` (N+1, s)
 (``jaxobs simulate`` writes such a file). Estimates are written by the extension: CSV (columns
 ``t`` and the state names, one series) or NPZ (``t`` (M,), ``x_hat`` (M, n) or (S, M, n),
-``state_names``), whole or not at all (a temporary file renamed over the target).
+``state_names``), whole or not at all (a temporary file renamed over the target). A NaN in
+``y`` is a missing sample, as in a CSV.
 """
 
 from __future__ import annotations
@@ -66,6 +69,7 @@ def _read_csv(path: Path, what: str, input_names) -> Measurements:
     if len(rows) < 2:
         raise JaxobsError(f"{src}: a header and no data rows")
     values = np.empty((len(rows) - 1, len(header)))
+    complete = {header.index(h) for h in ("t", *_input_columns(header, input_names))}
     for r, row in enumerate(rows[1:]):
         line = lines[r + 1][0]
         if len(row) != len(header):
@@ -73,12 +77,14 @@ def _read_csv(path: Path, what: str, input_names) -> Measurements:
                               f"{len(header)}")
         for c, cell in enumerate(row):
             try:
-                values[r, c] = float(cell)
+                values[r, c] = float(cell) if cell.strip() or c in complete else np.nan
             except ValueError:
                 raise JaxobsError(f"{src}: line {line}, column {header[c]!r}: expected a number, "
                                   f"got {cell.strip()!r}") from None
     inputs = _input_columns(header, input_names)
     outputs = [h for h in header if h != "t" and h not in inputs]
+    if not outputs:
+        raise JaxobsError(f"{src}: no output column in the header {','.join(header)}")
     col = {h: i for i, h in enumerate(header)}
     u = values[:, [col[h] for h in inputs]] if inputs else None
     y = values[:, [col[h] for h in outputs]]
@@ -138,10 +144,7 @@ def read_measurements(path: str | os.PathLike, system=None, *, what: str = "--da
         raise JaxobsError(f"{src}: expected a .csv or .npz file, got {ext or 'no extension'!r}")
     if data.t.shape[0] < 2:
         raise JaxobsError(f"{src}: expected at least 2 samples, got {data.t.shape[0]}")
-    for name, a in (("t", data.t), ("y", data.y), ("u", data.u)):
-        if a is not None and not np.all(np.isfinite(a)):
-            raise JaxobsError(f"{src}: {name} holds NaN or inf (missing samples are not "
-                              "supported: every sample needs every output)")
+    check_complete(data, src)
     if system is not None:
         if data.y.shape[2] != system.n_outputs:
             raise JaxobsError(f"{src}: the system has {system.n_outputs} output(s), the file "
@@ -151,6 +154,26 @@ def read_measurements(path: str | os.PathLike, system=None, *, what: str = "--da
             raise JaxobsError(f"{src}: the system has {system.n_inputs} input(s), the file has "
                               f"{s} ({', '.join(data.input_names)})")
     return data
+
+
+def check_complete(data: Measurements, src: str) -> None:
+    """Raise unless t and u are finite and y is finite or NaN (a missing sample), with no output
+    missing at every sample of a series."""
+    for name, a in (("t", data.t), ("u", data.u)):
+        if a is not None and not np.all(np.isfinite(a)):
+            k = int(np.argwhere(~np.isfinite(a))[0][0])
+            raise JaxobsError(f"{src}: {name} at sample {k} is not a finite number (only outputs "
+                              "may be missing; t and the inputs must be complete)")
+    if np.isinf(data.y).any():
+        s, k, j = (int(i) for i in np.argwhere(np.isinf(data.y))[0])
+        raise JaxobsError(f"{src}: output {data.output_names[j]!r} is {data.y[s, k, j]} at "
+                          f"t = {data.t[k]:g}, expected a number or NaN (missing)")
+    empty = np.isnan(data.y).all(axis=1)  # (S, p)
+    if empty.any():
+        s, j = (int(i) for i in np.argwhere(empty)[0])
+        series = f" of series {s}" if data.y.shape[0] > 1 else ""
+        raise JaxobsError(f"{src}: output {data.output_names[j]!r}{series} is missing (NaN) at "
+                          "every sample")
 
 
 def uniform_step(t, *, what: str = "--data", needs: str = "the estimator") -> float:

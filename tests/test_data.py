@@ -40,17 +40,38 @@ def test_npz_single_and_many_series(tmp_path):
     ("time,y1\n0,1\n", "no column 't' in the header time,y1"),
     ("t,y1\n", "a header and no data rows"),
     ("t,y1,y2\n0,1,2\n0.1,abc,2\n", "line 3, column 'y1': expected a number, got 'abc'"),
-    ("t,y1,y2\n0,1,2\n0.1,,2\n", "line 3, column 'y1': expected a number, got ''"),
+    ("t,y1,u1\n0,1,2\n0.1,1,\n", "line 3, column 'u1': expected a number, got ''"),
     ("t,y1,y2\n0,1\n", "line 2 has 2 cells, the header has 3"),
     ("t,y1,y1\n0,1,2\n0.1,1,2\n", "column 'y1' appears twice"),
     ("t,y1,y2\n0,1,2\n", "at least 2 samples"),
-    ("t,y1,y2\n0,1,nan\n0.1,1,2\n", "y holds NaN or inf"),
+    ("t,y1,y2\n0,1,nan\n0.1,1,\n", "output 'y2' is missing \\(NaN\\) at every sample"),
+    ("t,y1,y2\n0,1,inf\n0.1,1,2\n", "output 'y2' is inf at t = 0, expected a number or NaN"),
+    ("t,y1,y2\n0,1,2\nnan,1,2\n", "t at sample 1 is not a finite number"),
+    ("t,u1\n0,1\n0.1,2\n", "no output column in the header t,u1"),
     ("t,y1\n0,1\n0.1,2\n", "the system has 2 output\\(s\\), the file has 1 \\(y1\\)"),
 ])
 def test_csv_errors_name_file_and_column(tmp_path, text, message):
     path = write(tmp_path, text)
     with pytest.raises(JaxobsError, match=f"^--data '{path}': .*{message}"):
         read_measurements(path, two_link_arm())
+
+
+def test_missing_outputs_are_nan(tmp_path):
+    """An empty or nan output cell is a missing sample of that output (CSV); NaN in an NPZ's y
+    too, checked per series."""
+    d = read_measurements(write(tmp_path, "t,y1,y2\n0,1,\n0.1,nan,2\n0.2,NaN,3\n"))
+    np.testing.assert_array_equal(d.y, [[[1, np.nan], [np.nan, 2], [np.nan, 3]]])
+    y = np.ones((2, 3, 1))
+    y[0, 1] = np.nan
+    np.savez(tmp_path / "a.npz", t=np.arange(3.0), y=y)
+    assert np.isnan(read_measurements(tmp_path / "a.npz").y).sum() == 1
+    y[1] = np.nan
+    np.savez(tmp_path / "a.npz", t=np.arange(3.0), y=y)
+    with pytest.raises(JaxobsError, match="output 'y1' of series 1 is missing \\(NaN\\) at every"):
+        read_measurements(tmp_path / "a.npz")
+    np.savez(tmp_path / "a.npz", t=np.arange(3.0), y=np.ones((3, 1)), u=[0, np.nan, 1])
+    with pytest.raises(JaxobsError, match="u at sample 1 is not a finite number"):
+        read_measurements(tmp_path / "a.npz")
 
 
 def test_npz_and_extension_errors(tmp_path):

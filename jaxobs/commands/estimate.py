@@ -6,7 +6,9 @@
 MODULE:FACTORY names a function (in MODULE.py in the working directory, or an installed
 package) that returns a jaxobs ControlAffineSystem or Scenario (``jaxobs.systems.loading``);
 without --system the paper's two-link arm runs. The data's t gives the sample time (it must be
-uniform and increasing); the data file format is in ``jaxobs.data``. The filters' Q and R follow
+uniform and increasing); the data file format is in ``jaxobs.data``. An empty or nan output
+cell is a missing sample: ekf, ekf-cd, ukf and iekf skip that output's update (mhe and nlpv
+refuse such data). The filters' Q and R follow
 the scenario's noise (``noise_statistics``: the factory's Scenario, or variance * I on the
 system's noise inputs E, D). The estimates are written as CSV or NPZ by --out's extension with
 the columns t and the system's state names.
@@ -17,6 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from jaxobs._validation import JaxobsError
+
+#: the estimators that cannot skip a missing (NaN) sample
+NO_MISSING = ("mhe", "nlpv")
 
 
 def add_arguments(p):
@@ -145,6 +150,12 @@ def run(args) -> int:
     if out.suffix.lower() == ".csv" and data.y.shape[0] > 1:
         raise JaxobsError(f"--out: a CSV holds one series, --data has {data.y.shape[0]} "
                           "(write .npz)")
+    missing = np.isnan(data.y)
+    if missing.any() and args.estimator in NO_MISSING:
+        k, j = (int(i) for i in np.argwhere(missing)[0][1:])
+        raise JaxobsError(f"--data {args.data!r}: output {data.output_names[j]!r} is missing at "
+                          f"t = {data.t[k]:g}; --estimator {args.estimator} cannot skip missing "
+                          "samples (ekf, ekf-cd, ukf, iekf can)")
     options = estimator_options(args, system.n_states, dt)
     design = None
     if args.estimator == "nlpv":
@@ -160,6 +171,7 @@ def run(args) -> int:
     bad = int(np.sum(~np.all(np.isfinite(x_hat), axis=(1, 2))))
     print(f"{args.estimator}: {x_hat.shape[0]} series x {n_steps} steps (dt {dt:g} s) in "
           f"{extra['estimator_seconds']:.2f} s -> {out}"
+          + (f"; {int(missing.sum())} missing output sample(s) skipped" if missing.any() else "")
           + (f"; {bad} series diverged" if bad else ""))
     return 0
 

@@ -10,6 +10,8 @@ estimator once and returns a ``Prepared``: ``run(y)`` maps measurements y (S, N+
 grid, or a coarser one), and ``extra`` records its settings. Every built-in entry takes the
 options ``x0_hat`` (n,) (the start of every seed's estimate, default zero) and, except nlpv,
 ``P0`` (n, n) (the initial covariance; MHE's prior weight is its inverse).
+``run_estimator_on_truth`` adds ``missing=True`` when y holds NaN (missing samples): the
+filters then build the run that skips them (``compiled_runner``), nlpv and mhe refuse.
 ``register_estimator`` adds one (the lead adds "mhe", "ukf", "iekf" this way) without touching
 the rest of the study.
 
@@ -81,13 +83,17 @@ def _uses_input(u) -> bool:
     return u is not None and bool(np.any(np.asarray(u) != 0))
 
 
-def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None):
+def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None, missing: bool = False):
     """``run_seeds_last`` of ``est`` compiled once for ``chunk`` seeds -> (run, seconds).
 
     ``x0_hat`` (n,): the estimate's start, the same for every seed (default zero).
+    ``missing``: y will hold NaN (missing samples); then nothing is compiled here (seconds 0).
 
     ``run(y)`` takes up to ``chunk`` seeds, pads the batch with copies of its last seed (dropped
-    again) and returns x_hat (S, N+1, n) as numpy. ``fallback_extra(est)`` is what to record
+    again) and returns x_hat (S, N+1, n) as numpy. A NaN in y is a missing sample: such a batch
+    runs ``run_seeds_last`` on the concrete y, which passes the NaNs as ``Observation.mask`` (the
+    filter skips those outputs' updates; an estimator that cannot is refused), compiled on the
+    first such batch (``_batching`` jits its scan). ``fallback_extra(est)`` is what to record
     of the parts that run under ``vmap``.
     """
     from jaxobs.estimators import run_seeds_last
@@ -101,7 +107,7 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None):
     sharding = seed_sharding(chunk)  # seeds split over local devices (None: one device)
     spec = jax.ShapeDtypeStruct((chunk, t.shape[0], n_outputs), jnp.float64, sharding=sharding)
     c0 = time.perf_counter()
-    compiled = fn.lower(spec, t, u_arg).compile()
+    compiled = None if missing else fn.lower(spec, t, u_arg).compile()
     seconds = time.perf_counter() - c0
 
     def run(y):
@@ -115,7 +121,10 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None):
         if k < chunk:
             y = jnp.concatenate([y, jnp.broadcast_to(y[-1:], (chunk - k,) + y.shape[1:])])
         y = y if sharding is None else jax.device_put(y, sharding)
-        x_hat = jax.block_until_ready(compiled(y, t, u_arg))
+        if compiled is None or bool(jnp.isnan(y).any()):  # missing samples: the mask from y
+            x_hat = jax.block_until_ready(run_seeds_last(est, y, t, u_arg, x0_hat=x0).x_hat)
+        else:
+            x_hat = jax.block_until_ready(compiled(y, t, u_arg))
         return x_hat if k == chunk else x_hat[:k]
 
     return run, seconds
@@ -187,14 +196,22 @@ def _prepare_of(build: Callable):
     """A registry ``prepare`` from a seeds-last builder: the estimator compiled for ``chunk``
     seeds (``compiled_runner``); ``prepare.build`` is the builder (``fusable``)."""
     def prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK, x0_hat=None,
-                **options):
+                missing: bool = False, **options):
         est, use_input, extra = build(scenario, u, study=study, **options)
         run, comp = compiled_runner(est, t, u if use_input else None, chunk,
-                                    scenario.system.n_outputs, x0_hat)
+                                    scenario.system.n_outputs, x0_hat, missing)
         return Prepared(lambda y: (t, run(y)), {**extra, "compile_seconds": comp})
 
     prepare.build = build
     return prepare
+
+
+def refuse_missing(missing: bool, name: str) -> None:
+    """The one-line refusal of y with NaN (missing samples) by an estimator that cannot skip
+    them."""
+    if missing:
+        raise JaxobsError(f"y: holds NaN (missing samples); {name} cannot skip them (ekf, "
+                          "ekf-cd, ukf, iekf can)")
 
 
 def _no_options(unused: dict, name: str) -> None:
@@ -205,12 +222,12 @@ def _no_options(unused: dict, name: str) -> None:
 def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
                   solver: str = "tsit5", substeps: int = 1, scheduling: str = "propagated",
                   embedding=None, allow_unverified: bool = False, clip_theta: bool = True,
-                  x0_hat=None,
-                  **unused):
+                  x0_hat=None, missing: bool = False, **unused):
     from jaxobs.estimators import nlpv as NL
     from jaxobs.systems.base import ControlAffineSystem
 
     _no_options(unused, "nlpv")
+    refuse_missing(missing, "nlpv")
     if not isinstance(scenario.system, ControlAffineSystem):
         raise JaxobsError(f"nlpv: the NLPV observer needs a control-affine system "
                           f"(ControlAffineSystem), got a {type(scenario.system).__name__} "
@@ -275,6 +292,8 @@ def run_estimator_on_truth(name: str, scenario, t, y, u=None, *, design=None, st
         raise JaxobsError(f"y: expected shape (S, N+1, p), got {tuple(y.shape)}")
     n_seeds = y.shape[0]
     chunk = n_seeds if chunk is None else min(int(chunk), n_seeds)
+    if bool(jnp.isnan(y).any()):  # missing samples (module docstring)
+        options["missing"] = True
     prepared = prepare_estimator(name, scenario, t, u, design=design, study=study, chunk=chunk,
                                  **options)
     parts, seconds, t_hat = [], 0.0, None
@@ -711,7 +730,8 @@ def check_mhe_horizon(horizon: int, mhe_dt: float, dt: float, t_final: float, *,
 
 def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
                  mhe_dt: float = 0.05, horizon: int | None = None,
-                 weighting: str | None = None, x0_hat=None, P0=None, **options):
+                 weighting: str | None = None, x0_hat=None, P0=None, missing: bool = False,
+                 **options):
     from jaxobs.estimators.mhe import (
         convergence_statistics,
         mhe_sample_indices,
@@ -719,6 +739,7 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
         solver_summary,
     )
 
+    refuse_missing(missing, "mhe")
     if P0 is not None:  # the full-information prior's weight is the inverse covariance
         options["prior_weight"] = np.linalg.inv(np.asarray(P0, dtype=float))
     if weighting is None:

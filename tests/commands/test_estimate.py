@@ -154,3 +154,68 @@ def test_estimate_runs_a_general_model(tmp_path, monkeypatch):
     assert lines[0] == "t,angle,rate" and len(lines) == 22
     angle = np.array([float(r.split(",")[1]) for r in lines[1:]])
     assert np.max(np.abs(angle - 0.5 * np.cos(3.13 * t))) < 0.05
+
+
+TWO_OUTPUTS = '''
+import jax.numpy as jnp
+import numpy as np
+from jaxobs.simulate import Scenario
+from jaxobs.systems.model import StateSpaceModel
+
+
+def scenario():
+    model = StateSpaceModel(lambda x, u: jnp.array([x[1], -9.8 * jnp.sin(x[0])]), n_states=2,
+                            measurement=lambda x, u: jnp.array([jnp.sin(x[0]), x[1]]),
+                            state_names=("angle", "rate"))
+    return Scenario(model, [0.5, 0.0], 0.01, 1.0, "paper", np.diag([0.01] * 4), scheme="rk4")
+'''
+
+
+def test_estimate_skips_missing_samples(tmp_path, monkeypatch, capsys):
+    """Empty and nan output cells: the estimates equal the per-seed run (``base.run``) of the
+    same filter on y with NaN there (which skips exactly those outputs' updates:
+    tests/estimators/test_time_axis.py); the seeds-last runner gets the mask, not NaN."""
+    import sys
+
+    from jaxobs.estimators import ekf as E
+    from jaxobs.estimators import run as run_one
+
+    name = "jaxobs_test_two_outputs"
+    (tmp_path / f"{name}.py").write_text(TWO_OUTPUTS)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    t = np.arange(16) * 0.01
+    rng = np.random.default_rng(1)
+    y = np.stack([np.sin(0.5 * np.cos(3.13 * t)), -1.5 * np.sin(3.13 * t)], 1)
+    y += 0.05 * rng.normal(size=y.shape)
+    y[3, 1] = y[9, 0] = y[6] = np.nan
+    cell = [[("" if (k, j) == (3, 1) else "nan" if np.isnan(v) else repr(v))
+             for j, v in enumerate(row)] for k, row in enumerate(y.tolist())]
+    (tmp_path / "y.csv").write_text("t,s,r\n" + "".join(
+        f"{a!r},{b},{c}\n" for a, (b, c) in zip(t.tolist(), cell, strict=True)))
+    argv = ["estimate", "--system", f"{name}:scenario", "--data", "y.csv", "--estimator",
+            "ekf", "--x0-hat", "0.3,0", "--out", "x.csv"]
+    assert main(argv) == 0
+    assert "4 missing output sample(s) skipped" in capsys.readouterr().out
+    got = np.loadtxt(tmp_path / "x.csv", delimiter=",", skiprows=1)[:, 1:]
+    scenario = user_scenario(load_factory(f"{name}:scenario"), dt=0.01, t_final=0.15)
+    est = E.ekf(scenario.system, E.config_for(scenario))
+    want = run_one(est, y, t, x0_hat=np.array([0.3, 0.0])).x_hat
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("text, flags, message", [
+    ("t,angle_meas\n0,\n0.01,\n0.02,nan\n", [],
+     "output 'angle_meas' is missing \\(NaN\\) at every sample"),
+    ("t,angle_meas\n0,1\nnan,2\n0.02,3\n", [], "t at sample 1 is not a finite number"),
+    ("t,angle_meas\n0,1\n0.01,\n0.02,3\n", ["--estimator", "mhe"],
+     "output 'angle_meas' is missing at t = 0.01; --estimator mhe cannot skip missing"),
+])
+def test_estimate_refuses_unusable_gaps(user_module, tmp_path, capsys, text, flags, message):
+    (tmp_path / "y.csv").write_text(text)
+    argv = ["estimate", "--system", f"{user_module}:system", "--data", "y.csv", "--out",
+            "x.csv", "--estimator", "ekf", *flags]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err) and len(err.strip().splitlines()) == 1
