@@ -74,12 +74,9 @@ def parse_numbers(flag: str, text: str, sizes: tuple[int, ...]) -> np.ndarray:
 
 def covariance_from_flag(flag: str, text: str, n: int) -> np.ndarray:
     """--P0: a number c (c I), n diagonal entries, or n*n entries row by row; checked PD."""
-    from jaxobs._validation import check_pd
+    from jaxobs.study.config import covariance_from_entries
 
-    vals = parse_numbers(flag, text, tuple(dict.fromkeys((1, n, n * n))))
-    P0 = (vals[0] * np.eye(n) if vals.size == 1 and n > 1 else np.diag(vals)
-          if vals.size == n else vals.reshape(n, n))
-    return check_pd(flag, P0)
+    return covariance_from_entries(flag, parse_numbers(flag, text, (1, n, n * n)), n)
 
 
 def estimate_scenario(spec: str | None, dt: float, t_final: float, variance: float | None):
@@ -97,13 +94,9 @@ def estimate_scenario(spec: str | None, dt: float, t_final: float, variance: flo
 def estimator_options(args, n: int, dt: float) -> dict:
     """The estimator's options from --x0-hat, --P0, --solver, --mhe-dt, --horizon (n states,
     the data's sample time dt), each checked against the estimator it applies to."""
-    options = {}
-    if args.x0_hat is not None:
-        options["x0_hat"] = parse_numbers("--x0-hat", args.x0_hat, (n,))
-    if args.P0 is not None:
-        if args.estimator == "nlpv":
-            raise JaxobsError("--P0: the nlpv observer has no covariance")
-        options["P0"] = covariance_from_flag("--P0", args.P0, n)
+    from jaxobs.commands.montecarlo import initial_state_options
+
+    options = initial_state_options(args, n)
     if args.solver is not None:
         if args.estimator not in ("nlpv", "ekf-cd"):
             raise JaxobsError(f"--solver: applies to nlpv and ekf-cd, not {args.estimator}")

@@ -2,6 +2,7 @@
 
     jaxobs montecarlo --estimator {nlpv,ekf,ekf-cd,ukf,iekf,mhe} --seeds N [--dt DT]
                       [--t-final T] [--noise {paper,sde}] [--design design.json]
+                      [--system MODULE:FACTORY] [--x0-hat V1,V2,..] [--P0 P]
                       [--save-per-seed FILE] --out mc.json
 
 The JSON holds estimator, seeds, dt, t_final, noise, noise_maps, windows ({"0-15": {mean, std,
@@ -12,7 +13,10 @@ on the same truth by default: separate process and measurement noise (--noise-ma
 Without --design, nlpv runs the default design solved for the run's noise maps
 (``jaxobs.study.montecarlo.default_design``; about 20 s). A --design file is re-verified on this
 run's truth; an unverified one, or one solved for other noise maps or another system, is refused
-unless --allow-unverified-design (recorded in the JSON).
+unless --allow-unverified-design (recorded in the JSON). --system runs a user's model instead of
+the arm (any model of ``jaxobs.systems.model``'s protocol: continuous or discrete time, any
+measurement function; nlpv needs the arm). Every estimate starts at --x0-hat (default 0) with
+covariance --P0 (default I; mhe: its prior weight is the inverse).
 Seeds are streamed a chunk at a time (memory bounded by --chunk whatever --seeds): for ekf,
 ekf-cd, ukf and iekf on paper noise, truth, estimator and errors in one pass over time
 (--no-fuse: three steps, each timed in the JSON);
@@ -43,9 +47,12 @@ def add_arguments(p):
     add_scenario_arguments(p, noise_choices=("paper", "sde"))
     p.set_defaults(seeds=1000, noise_maps=None)  # separate, unless --system (below)
     p.add_argument("--system", default=None, metavar="MODULE:FACTORY",
-                   help="a user's system: a function returning a jaxobs ControlAffineSystem or "
-                        "Scenario (x0 and input from it, else 0); --dt, --t-final, --noise, "
-                        "--variance apply (default: the two-link arm)")
+                   help="a user's system: a function returning a jaxobs ControlAffineSystem, "
+                        "StateSpaceModel or Scenario (x0 and input from it, else 0); --dt, "
+                        "--t-final, --noise, --variance apply (default: the two-link arm)")
+    from jaxobs.commands._common import add_initial_state_arguments
+
+    add_initial_state_arguments(p, p0_default="I; mhe: the inverse of its prior weight")
     p.add_argument("--design", default=None, metavar="FILE",
                    help="design JSON for nlpv (`jaxobs design --out`); default: the default "
                         "design for the run's noise maps, computed on the fly")
@@ -139,6 +146,21 @@ def save_per_seed(path, per_seed: dict) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def initial_state_options(args, n: int) -> dict:
+    """{"x0_hat": (n,), "P0": (n, n)} from --x0-hat and --P0 where given (nlpv: no --P0)."""
+    from jaxobs._validation import JaxobsError
+    from jaxobs.commands.estimate import covariance_from_flag, parse_numbers
+
+    options = {}
+    if args.x0_hat is not None:
+        options["x0_hat"] = parse_numbers("--x0-hat", args.x0_hat, (n,))
+    if args.P0 is not None:
+        if args.estimator == "nlpv":
+            raise JaxobsError("--P0: the nlpv observer has no covariance")
+        options["P0"] = covariance_from_flag("--P0", args.P0, n)
+    return options
+
+
 def run(args) -> int:
     from jaxobs._validation import JaxobsError, check_positive
     from jaxobs.design.io import load_design, write_json_atomic
@@ -198,6 +220,7 @@ def run(args) -> int:
         design_source = f"computed: {DEFAULT_DESIGN_LABEL} (default_design)"
     if args.estimator == "nlpv":
         options["allow_unverified"] = args.allow_unverified_design
+    options.update(initial_state_options(args, scenario.system.n_states))
     result = montecarlo(args.estimator, seeds=args.seeds, scenario=scenario, design=design,
                         chunk=args.chunk, progress=_Progress(args.estimator, interactive),
                         per_seed=per_seed_out is not None, fuse=not args.no_fuse, **options)

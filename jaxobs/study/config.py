@@ -24,9 +24,14 @@ DESIGN_METHODS = ("nlpv", "dmvt", "qlpv")
 
 @dataclasses.dataclass(frozen=True)
 class ScenarioConfig:
-    """The truth: x0, sample time, horizon, noise convention, noise maps and variance."""
+    """The truth: x0, sample time, horizon, noise convention, noise maps and variance; and the
+    estimators' start: ``x0_hat`` (n entries; [] = zero) and ``P0`` (1, n or n*n entries: c I,
+    the diagonal, or the matrix row by row; [] = each estimator's default: [ekf] p0 I, MHE's
+    prior weight)."""
 
     x0: list[float] = dataclasses.field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0])
+    x0_hat: list[float] = dataclasses.field(default_factory=list)
+    P0: list[float] = dataclasses.field(default_factory=list)
     dt: float = 0.001
     t_final: float = 15.0
     noise: str = "paper"
@@ -40,14 +45,18 @@ class ScenarioConfig:
 @dataclasses.dataclass(frozen=True)
 class SystemConfig:
     """The plant: "" for the paper's two-link arm, or ``factory = "MODULE:FACTORY"`` returning
-    a user's ``ControlAffineSystem`` or ``Scenario`` (``jaxobs.systems.loading``; [scenario]'s
-    keys still set the grid, x0, noise and variance, the system keeps its own E and D)."""
+    a user's system of the model protocol (``ControlAffineSystem``, ``StateSpaceModel``:
+    continuous or discrete time, any measurement function) or ``Scenario``
+    (``jaxobs.systems.loading``; [scenario]'s keys still set the grid, x0, noise and variance,
+    the system keeps its own E and D)."""
 
     factory: str = ""
 
 
 #: what needs the arm's structure (its NLPV embedding, the design inputs): refused with a factory
-ARM_ONLY_ESTIMATORS = ("nlpv", "nlpv-shared")
+ARM_ONLY_ESTIMATORS = ("nlpv", "nlpv-dmvt", "nlpv-h2", "nlpv-shared", "nlpv-paper")
+#: the rows that run on a continuous-time model only (refused for a discrete-time factory)
+CONTINUOUS_ONLY_ESTIMATORS = ("ekf-cd",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,6 +281,12 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
     if not cfg.system.factory and len(sc.x0) != 4:
         raise JaxobsError(f"{src}: key 'scenario.x0' expected 4 numbers (the arm's q1, q2, "
                           f"q1-dot, q2-dot), got {len(sc.x0)}")
+    n = len(sc.x0)
+    if sc.x0_hat and (len(sc.x0_hat) != n or not all(abs(v) < float("inf") for v in sc.x0_hat)):
+        raise JaxobsError(f"{src}: key 'scenario.x0_hat' expected [] or {n} finite numbers (one "
+                          f"per state, as scenario.x0), got {sc.x0_hat}")
+    if sc.P0:
+        covariance_from_entries(f"{src}: key 'scenario.P0'", sc.P0, n)
     m = cfg.mhe
     for key, val in (("mhe.arrival_weight", m.arrival_weight),
                      ("mhe.process_weight", m.process_weight),
@@ -303,13 +318,57 @@ def validate_study(cfg: StudyConfig, src: str = "study") -> None:
         arm_rows = [e for e in cfg.estimators if e in ARM_ONLY_ESTIMATORS]
         if arm_rows:
             raise JaxobsError(f"{src}: key 'estimators' has {arm_rows[0]!r}, which needs the "
-                              "two-link arm's NLPV embedding; with [system] factory list only "
-                              "ekf, ekf-cd, ukf, iekf, mhe")
+                              "two-link arm's NLPV embedding (an LMI design); with [system] "
+                              "factory list only ekf, ekf-cd, ukf, iekf, mhe")
         for key, val in (("design.methods", cfg.design.methods),
                          ("design.sweep", cfg.design.sweep)):
             if val:
                 raise JaxobsError(f"{src}: key {key!r} designs observers for the two-link arm "
                                   "only; with [system] factory set it to []")
+
+
+def covariance_from_entries(what: str, values, n: int):
+    """An (n, n) covariance from 1 (c I), n (the diagonal) or n*n (row by row) numbers, checked
+    positive definite; errors start with ``what`` (the key or flag)."""
+    import numpy as np
+
+    from jaxobs._validation import check_pd
+
+    vals = np.asarray(values, dtype=float).ravel()
+    sizes = tuple(dict.fromkeys((1, n, n * n)))
+    if vals.size not in sizes or not np.all(np.isfinite(vals)):
+        want = " or ".join(str(k) for k in sizes)
+        raise JaxobsError(f"{what}: expected {want} finite number(s), got "
+                          f"{np.asarray(values).tolist()}")
+    P0 = (vals[0] * np.eye(n) if vals.size == 1 else np.diag(vals) if vals.size == n
+          else vals.reshape(n, n))
+    return check_pd(what, P0)
+
+
+def initial_options(cfg: StudyConfig, estimator: str) -> dict:
+    """The options ``x0_hat``, ``P0`` of a row running ``estimator`` from [scenario]'s keys
+    (absent when the key is []; nlpv, which has no covariance, takes no P0)."""
+    import numpy as np
+
+    sc, out = cfg.scenario, {}
+    if sc.x0_hat:
+        out["x0_hat"] = np.asarray(sc.x0_hat, dtype=float)
+    if sc.P0 and estimator != "nlpv":
+        out["P0"] = covariance_from_entries("study: key 'scenario.P0'", sc.P0, len(sc.x0))
+    return out
+
+
+def check_rows_for_model(cfg: StudyConfig, model, src: str = "study") -> None:
+    """Refuse the rows of ``cfg.estimators`` that cannot run ``model`` ([system] factory's):
+    one line naming the row (a discrete-time model: ekf-cd)."""
+    from jaxobs.systems.model import is_discrete
+
+    if is_discrete(model):
+        bad = [e for e in cfg.estimators if e in CONTINUOUS_ONLY_ESTIMATORS]
+        if bad:
+            raise JaxobsError(f"{src}: key 'estimators' has {bad[0]!r}, which needs a "
+                              f"continuous-time model; [system] factory "
+                              f"{cfg.system.factory!r} is discrete-time (use ekf, ukf, iekf)")
 
 
 def quick(cfg: StudyConfig) -> StudyConfig:

@@ -143,14 +143,16 @@ def _ekf_config(scenario, study, u, solver: str | None, substeps: int | None, P0
     """The filters' ``EKFConfig``: the study file's statistics or the scenario's noise model;
     the transition's scheme and substeps default to the scenario's (its truth's)."""
     from jaxobs.estimators import ekf as E
+    from jaxobs.systems.model import is_discrete
 
     n, p = scenario.system.n_states, scenario.system.n_outputs
     solver = solver or "tsit5"
     scheme = getattr(scenario, "scheme", "euler") if scheme is None else scheme
     substeps = getattr(scenario, "substeps", 1) if substeps is None else substeps
     if study is not None:  # the study file's filter statistics (paper convention)
-        c = study.ekf
-        return E.ekf_config(scenario.system, scenario.dt, c.process_variance * scenario.dt
+        c = study.ekf  # per step process_variance dt^2 (continuous), process_variance (discrete)
+        scale = 1.0 if is_discrete(scenario.system) else scenario.dt
+        return E.ekf_config(scenario.system, scenario.dt, c.process_variance * scale
                             * np.eye(n), c.measurement_variance * np.eye(p),
                             c.p0 * np.eye(n) if P0 is None else P0,
                             solver=solver, substeps=substeps, use_input=_uses_input(u),

@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from jaxobs._validation import JaxobsError
-from jaxobs.study.config import StudyConfig
+from jaxobs.study.config import StudyConfig, check_rows_for_model, initial_options
 
 # ----------------------------------------------------------------------------- truth and bounds
 
@@ -33,8 +33,10 @@ def scenario_for(cfg: StudyConfig):
         if len(sc.x0) != n:
             raise JaxobsError(f"study: key 'scenario.x0' has {len(sc.x0)} entries, the system "
                               f"{cfg.system.factory!r} has {n} states")
-        return user_scenario(obj, dt=sc.dt, t_final=sc.t_final, x0=sc.x0, noise=sc.noise,
-                             variance=sc.variance, what=what)
+        scenario = user_scenario(obj, dt=sc.dt, t_final=sc.t_final, x0=sc.x0, noise=sc.noise,
+                                 variance=sc.variance, what=what)
+        check_rows_for_model(cfg, scenario.system)
+        return scenario
     return paper_scenario(noise=sc.noise, dt=sc.dt, t_final=sc.t_final, x0=sc.x0,
                           noise_maps=sc.noise_maps, variance=sc.variance)
 
@@ -329,6 +331,7 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
     name = "nlpv" if row.key.startswith("nlpv") else row.key
     if row.key.startswith("mhe"):
         name = "mhe"
+    options.update(initial_options(cfg, name))  # [scenario] x0_hat, P0
     t_hat, x_hat, extra = run_estimator_on_truth(
         name, scenario, truth.t, y, truth.u, design=design, study=cfg, progress=progress,
         **options)

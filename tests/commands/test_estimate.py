@@ -124,11 +124,15 @@ def test_montecarlo_runs_a_general_model(estimator, tmp_path, monkeypatch, capsy
     monkeypatch.chdir(tmp_path)
     monkeypatch.delitem(sys.modules, name, raising=False)
     argv = ["montecarlo", "--system", f"{name}:scenario", "--estimator", estimator,
-            "--seeds", "3", "--dt", "0.01", "--t-final", "0.2", "--out", "mc.json"]
+            "--seeds", "3", "--dt", "0.01", "--t-final", "0.2", "--x0-hat", "0.5,0",
+            "--P0", "0.01,1", "--out", "mc.json"]
     assert main(argv) == 0
     got = json.loads((tmp_path / "mc.json").read_text())
     assert got["state_names"] == ["angle", "rate"] and got["diverged"] == 0
-    assert 0 < got["windows"]["0-0.2"]["median"][0] < 0.2
+    assert got["filter"]["P0"] == [[0.01, 0.0], [0.0, 1.0]]
+    # started at the truth's angle with a small variance: angle error 0.050 (ekf) to 0.051
+    # (ukf); from the default x0_hat = 0, P0 = I the ekf's is 0.082
+    assert 0 < got["windows"]["0-0.2"]["median"][0] < 0.065
     if estimator != "ekf-cd":  # the filters' transition: the truth's scheme
         assert (got["filter"]["scheme"], got["filter"]["substeps"]) == ("rk4", 2)
     assert main(argv[:4] + ["nlpv"] + argv[5:]) == 2

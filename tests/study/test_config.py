@@ -39,6 +39,14 @@ def test_user_file_overrides_some_keys(tmp_path):
         ("[scenario]\nt_final = 1.0005\n", "scenario.t_final"),
         ('[scenario]\nnoise = "pink"\n', "key 'scenario.noise' expected one of"),
         ("[seeds\n", "not valid TOML"),
+        ("[scenario]\nx0_hat = [1.0, 2.0]\n", "key 'scenario.x0_hat' expected [] or 4 finite"),
+        ("[scenario]\nP0 = [1.0, 2.0]\n", "key 'scenario.P0': expected 1 or 4 or 16 finite"),
+        ("[scenario]\nP0 = [1.0, 1.0, -1.0, 1.0]\n", "key 'scenario.P0': expected a positive "
+                                                      "definite"),
+        ('[system]\nfactory = "m:f"\n[design]\nmethods = []\nsweep = []\n',
+         "key 'estimators' has 'nlpv', which needs the two-link arm's NLPV embedding"),
+        ('estimators = ["ekf", "nlpv-dmvt"]\n[system]\nfactory = "m:f"\n[design]\nmethods = []\n'
+         'sweep = []\n', "key 'estimators' has 'nlpv-dmvt', which needs the two-link arm's"),
     ],
 )
 def test_bad_study_files_name_the_key_and_file(tmp_path, text, needle):
@@ -52,3 +60,18 @@ def test_bad_study_files_name_the_key_and_file(tmp_path, text, needle):
 def test_missing_file():
     with pytest.raises(JaxobsError, match="does not exist"):
         load_study("/nonexistent/study.toml")
+
+
+def test_initial_options_of_a_row(tmp_path):
+    import numpy as np
+
+    from jaxobs.study.config import initial_options
+
+    p = tmp_path / "s.toml"
+    p.write_text("[scenario]\nx0_hat = [0.5, 0, 0, 0]\nP0 = [1, 2, 3, 4]\n")
+    cfg = load_study(p)
+    got = initial_options(cfg, "ekf")
+    np.testing.assert_array_equal(got["x0_hat"], [0.5, 0, 0, 0])
+    np.testing.assert_array_equal(got["P0"], np.diag([1.0, 2, 3, 4]))
+    assert set(initial_options(cfg, "nlpv")) == {"x0_hat"}
+    assert initial_options(load_study(), "ekf") == {}

@@ -87,3 +87,80 @@ def test_initial_estimate_options(user_module, name):
                                              x0_hat=[0.3, -0.2], P0=1e-12 * np.eye(2))
     np.testing.assert_allclose(x_hat[0, 0], [0.3, -0.2], atol=1e-9)
     assert extra["filter"]["P0"] == (1e-12 * np.eye(2)).tolist()
+
+
+DISCRETE = '''
+import jax.numpy as jnp
+from jaxobs.systems.model import StateSpaceModel
+
+
+def model():
+    """A discrete-time pendulum map with y = sin(angle): no C, no vector field."""
+    return StateSpaceModel(
+        lambda x, u: jnp.array([x[0] + 0.05 * x[1], x[1] - 0.05 * 9.8 * jnp.sin(x[0])]),
+        n_states=2, measurement=lambda x, u: jnp.sin(x[:1]), time="discrete",
+        state_names=("angle", "rate"), name="discrete pendulum")
+'''
+
+GENERAL_STUDY = """
+estimators = {estimators}
+figures = false
+[system]
+factory = "jaxobs_test_discrete:model"
+[scenario]
+x0 = [0.8, 0.0]
+x0_hat = {x0_hat}
+P0 = [1e-4]
+dt = 0.05
+t_final = 1.0
+variance = 1e-4
+windows = [[0.0, 1.0]]
+[seeds]
+count = 3
+[ekf]
+process_variance = 1e-4
+measurement_variance = 1e-4
+[design]
+methods = []
+sweep = []
+[mhe]
+dts = [0.05]
+"""
+
+
+@pytest.fixture
+def discrete_study(tmp_path, monkeypatch):
+    import sys
+
+    (tmp_path / "jaxobs_test_discrete.py").write_text(DISCRETE)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delitem(sys.modules, "jaxobs_test_discrete", raising=False)
+
+    def write(estimators='["ekf", "iekf"]', x0_hat="[0.8, 0.0]"):
+        path = tmp_path / "general.toml"
+        path.write_text(GENERAL_STUDY.format(estimators=estimators, x0_hat=x0_hat))
+        return path
+
+    return write
+
+
+def test_reproduce_runs_a_discrete_nonlinear_model(discrete_study, tmp_path):
+    """[system] factory returning a StateSpaceModel (discrete time, y = sin(angle)) through
+    reproduce, with [scenario] x0_hat and P0 reaching every row."""
+    res = reproduce(load_study(discrete_study()), tmp_path / "out", progress=lambda m: None)
+    assert not res["failed_stages"]
+    for row in res["table2"]:
+        assert row["status"] == "ok" and row["steps"] == 20 and row["diverged"] == 0
+        assert row["system"] == "discrete pendulum" and row["filter"]["P0"] == [[1e-4, 0],
+                                                                                 [0, 1e-4]]
+        # started at the truth with P0 = 1e-4 I: median errors (0.011, 0.051) for the ekf;
+        # from x0_hat = 0 with that P0 they are (0.092, 0.226)
+        med = np.median(row["per_seed"]["0-1"], axis=0)
+        assert med[0] < 0.03 and med[1] < 0.1
+
+
+def test_rows_that_cannot_take_the_model_are_refused(discrete_study):
+    cfg = load_study(discrete_study('["ekf", "ekf-cd"]'))
+    with pytest.raises(JaxobsError, match="^study: key 'estimators' has 'ekf-cd', which needs a "
+                                          "continuous-time model; .*discrete-time"):
+        stages.scenario_for(cfg)
