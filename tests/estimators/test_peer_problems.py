@@ -300,12 +300,74 @@ def test_forced_van_der_pol_equals_filterpy():
     assert err < 0.3, err
 
 
-@pytest.mark.parametrize("estimator", ["ekf", "ukf"])
-def test_ungm_through_montecarlo(estimator):
-    """200 seeds of the UNGM (20 steps) through montecarlo: no seed diverges and every filter
-    beats the spread of the prior (the state's RMS is ~10)."""
-    sc = Scenario(ungm([[1.0, 0.0]], [[0.0, 1.0]]), [0.1], 1.0, 20.0, "paper",
-                  np.diag([1.0, 1.0]), input=lambda t: jnp.array([8 * jnp.cos(1.2 * t)]))
-    out = montecarlo(estimator, scenario=sc, seeds=200, windows=[(0.0, 20.0)], chunk=200)
-    assert out["diverged"] == 0
-    assert np.isfinite(out["windows"]["0-20"]["median"][0])
+# ------------------------------------------------ every problem through montecarlo, 200 seeds
+
+
+def radar_scenario():
+    """The radar tracker as a truth: velocity and altitude random walks, range sd 10."""
+    E_map = np.hstack([np.diag([0.0, 1.0, 1.0]), np.zeros((3, 1))])
+    D_map = np.hstack([np.zeros((1, 3)), np.eye(1)])
+    return Scenario(radar(E_map, D_map), [0.0, 100.0, 1000.0], RADAR_DT, 20 * RADAR_DT, "paper",
+                    np.diag([0.0, 0.01, 0.01, 100.0]))
+
+
+def pendulum_scenario():
+    model = StateSpaceModel(lambda x, u: jnp.array([x[1], -G * jnp.sin(x[0])]), n_states=2,
+                            measurement=lambda x, u: jnp.sin(x[:1]))
+    return Scenario(model, [1.5, 0.0], PEND_DT, 40 * PEND_DT, "paper", np.diag([0.0, 0.1, 0.09]))
+
+
+def ungm_scenario():
+    return Scenario(ungm([[1.0, 0.0]], [[0.0, 1.0]]), [0.1], 1.0, 20.0, "paper",
+                    np.diag([1.0, 1.0]), input=lambda t: jnp.array([8 * jnp.cos(1.2 * t)]))
+
+
+def lorenz_scenario():
+    """Lorenz-63 sampled every 0.25 s for 2 s, truth and filters by 2 RK4 substeps (5, as in the
+    dynamax comparison, compiles 4x longer here)."""
+    return Scenario(StateSpaceModel(lorenz, n_states=3, C=np.eye(3)), [1.0, 1.0, 25.0],
+                    LORENZ_DT, 2.0, "paper", np.diag([0.04] * 3 + [1.0] * 3), scheme="rk4",
+                    substeps=2)
+
+
+def van_der_pol_scenario():
+    model = StateSpaceModel(lambda x, u: jnp.array([x[1], (1 - x[0] ** 2) * x[1] - x[0] + u[0]]),
+                            n_states=2, n_inputs=1, C=[[1.0, 0.0]], E=np.eye(3)[:2],
+                            D=np.eye(3)[2:])
+    return Scenario(model, [2.0, 0.0], 0.1, 3.0, "paper", np.diag([0.01, 0.01, 0.04]),
+                    input=lambda t: jnp.array([1.2 * jnp.cos(0.6 * t)]), scheme="rk4",
+                    substeps=2)
+
+
+@pytest.mark.parametrize("problem, estimator, x0_hat, P0, ratio", [
+    ("radar", "ekf", [-10.0, 90.0, 1100.0], np.diag([50.0, 50.0, 2500.0]), 0.5),
+    ("pendulum", "ukf", [1.0, 0.0], np.diag([0.5, 1.0]), 0.5),
+    ("ungm", "ekf", [0.1], np.eye(1), 0.95),
+    ("ungm", "ukf", [0.1], np.eye(1), 0.8),
+    ("lorenz", "ekf", [3.0, 3.0, 20.0], 10 * np.eye(3), 0.5),
+    ("van der pol", "iekf", [1.0, 0.5], np.eye(2), 0.5),
+])
+def test_problem_through_montecarlo(problem, estimator, x0_hat, P0, ratio):
+    """200 seeds of each problem (8 to 40 steps) through montecarlo, started off the truth: no
+    seed diverges, and the median L2 error (the norm over the states) is below ``ratio`` times
+    that of the prior mean x0_hat held for the whole run, on the same seeds. Measured: radar 18
+    against 120, pendulum 0.28 / 1.9, Lorenz 2.1 / 20, Van der Pol 0.27 / 2.1; the UNGM's
+    y = x^2 / 20 does not tell the sign of x, and the Gaussian filters do little better than
+    the prior there (ekf 38, ukf 31 against 43: the UKF ahead, as in the literature)."""
+    from jaxobs.metrics import window_weights
+
+    sc = {"radar": radar_scenario, "pendulum": pendulum_scenario, "ungm": ungm_scenario,
+          "lorenz": lorenz_scenario, "van der pol": van_der_pol_scenario}[problem]()
+    seeds = 200
+    out = montecarlo(estimator, scenario=sc, seeds=seeds, windows=[(0.0, sc.t_final)],
+                     chunk=seeds, x0_hat=np.asarray(x0_hat), P0=P0,
+                     trajectories=range(seeds))
+    assert out["diverged"] == 0 and out["seeds"] == seeds
+    assert out["filter"]["P0"] == np.asarray(P0).tolist()
+    t, _, _ = out["trajectories"][0]
+    w = window_weights(t, [(0.0, sc.t_final)])[0]
+    x = np.stack([out["trajectories"][s][1] for s in range(seeds)])
+    prior = np.sqrt(np.einsum("smn,m->sn", (x - np.asarray(x0_hat)) ** 2, w))
+    got = np.linalg.norm(out["windows"][f"0-{sc.t_final:g}"]["median"])
+    want = np.linalg.norm(np.median(prior, axis=0))
+    assert got < ratio * want, (got, want)
