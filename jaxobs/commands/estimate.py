@@ -4,14 +4,14 @@
                     [--design design.json] [--x0-hat 0,0] [--P0 1] [--variance V]
 
 MODULE:FACTORY names a function (in MODULE.py in the working directory, or an installed
-package) that returns a jaxobs ControlAffineSystem or Scenario (``jaxobs.systems.loading``);
-without --system the paper's two-link arm runs. The data's t gives the sample time (it must be
-uniform and increasing); the data file format is in ``jaxobs.data``. An empty or nan output
-cell is a missing sample: ekf, ekf-cd, ukf and iekf skip that output's update (mhe and nlpv
-refuse such data). The filters' Q and R follow
-the scenario's noise (``noise_statistics``: the factory's Scenario, or variance * I on the
-system's noise inputs E, D). The estimates are written as CSV or NPZ by --out's extension with
-the columns t and the system's state names.
+package) that returns a jaxobs ControlAffineSystem, StateSpaceModel (continuous or discrete
+time, any measurement function) or Scenario (``jaxobs.systems.loading``); without --system the
+paper's two-link arm runs. The data's t gives the sample time (it must be uniform and
+increasing); the data file format is in ``jaxobs.data``. An empty or nan output cell is a
+missing sample: ekf, ekf-cd, ukf and iekf skip that output's update (mhe and nlpv refuse such
+data). The filters' Q and R follow the scenario's noise (``noise_statistics``: the factory's
+Scenario, or variance * I on the system's noise inputs E, D). The estimates are written as CSV
+or NPZ by --out's extension with the columns t and the system's state names.
 """
 
 from __future__ import annotations
@@ -34,13 +34,14 @@ def add_arguments(p):
     p.formatter_class = argparse.RawDescriptionHelpFormatter
 
     p.add_argument("--system", default=None, metavar="MODULE:FACTORY",
-                   help="a function returning a jaxobs ControlAffineSystem or Scenario, imported "
-                        "from the working directory or an installed package (default: the "
-                        "paper's two-link arm)")
+                   help="a function returning a jaxobs ControlAffineSystem, StateSpaceModel or "
+                        "Scenario, imported from the working directory or an installed package "
+                        "(default: the paper's two-link arm)")
     p.add_argument("--data", required=True, metavar="FILE",
                    help="measurements: .csv with a header naming t and the outputs (optional "
-                        "input columns u1.. or the system's input names), or .npz with t, y "
-                        "(N+1, p) or (S, N+1, p), optional u")
+                        "input columns u1.. or the system's input names; an empty or nan output "
+                        "cell is a missing sample), or .npz with t, y (N+1, p) or (S, N+1, p), "
+                        "optional u")
     p.add_argument("--estimator", required=True, choices=sorted(ESTIMATORS),
                    help="the estimator to run")
     p.add_argument("--design", default=None, metavar="FILE",
