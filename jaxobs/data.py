@@ -126,11 +126,11 @@ def _read_npz(path: Path, what: str) -> Measurements:
                         u.astype(float), names, inputs)
 
 
-def read_measurements(path: str | os.PathLike, system=None, *, what: str = "--data"
-                      ) -> Measurements:
+def read_measurements(path: str | os.PathLike, system=None, *, what: str = "--data",
+                      missing: bool = False) -> Measurements:
     """Read a CSV or NPZ measurement file (module docstring) and check it against ``system``
     (its number of outputs and inputs) if given: one-line errors name the file and the column
-    or array."""
+    or array. ``missing``: allow missing output samples (NaN in y); otherwise refused."""
     path = Path(path)
     src = f"{what} {str(path)!r}"
     if not path.is_file():
@@ -145,6 +145,10 @@ def read_measurements(path: str | os.PathLike, system=None, *, what: str = "--da
     if data.t.shape[0] < 2:
         raise JaxobsError(f"{src}: expected at least 2 samples, got {data.t.shape[0]}")
     check_complete(data, src)
+    if not missing and np.isnan(data.y).any():
+        s, k, j = (int(i) for i in np.argwhere(np.isnan(data.y))[0])
+        raise JaxobsError(f"{src}: output {data.output_names[j]!r} is missing (empty or nan) at "
+                          f"t = {data.t[k]:g}; every sample needs every output here")
     if system is not None:
         if data.y.shape[2] != system.n_outputs:
             raise JaxobsError(f"{src}: the system has {system.n_outputs} output(s), the file "

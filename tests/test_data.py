@@ -59,16 +59,20 @@ def test_csv_errors_name_file_and_column(tmp_path, text, message):
 def test_missing_outputs_are_nan(tmp_path):
     """An empty or nan output cell is a missing sample of that output (CSV); NaN in an NPZ's y
     too, checked per series."""
-    d = read_measurements(write(tmp_path, "t,y1,y2\n0,1,\n0.1,nan,2\n0.2,NaN,3\n"))
+    path = write(tmp_path, "t,y1,y2\n0,1,\n0.1,nan,2\n0.2,NaN,3\n")
+    d = read_measurements(path, missing=True)
     np.testing.assert_array_equal(d.y, [[[1, np.nan], [np.nan, 2], [np.nan, 3]]])
+    with pytest.raises(JaxobsError, match="output 'y2' is missing \\(empty or nan\\) at t = 0; "
+                                          "every sample needs every output here"):
+        read_measurements(path)  # unless asked for (jaxobs fit needs every sample)
     y = np.ones((2, 3, 1))
     y[0, 1] = np.nan
     np.savez(tmp_path / "a.npz", t=np.arange(3.0), y=y)
-    assert np.isnan(read_measurements(tmp_path / "a.npz").y).sum() == 1
+    assert np.isnan(read_measurements(tmp_path / "a.npz", missing=True).y).sum() == 1
     y[1] = np.nan
     np.savez(tmp_path / "a.npz", t=np.arange(3.0), y=y)
     with pytest.raises(JaxobsError, match="output 'y1' of series 1 is missing \\(NaN\\) at every"):
-        read_measurements(tmp_path / "a.npz")
+        read_measurements(tmp_path / "a.npz", missing=True)
     np.savez(tmp_path / "a.npz", t=np.arange(3.0), y=np.ones((3, 1)), u=[0, np.nan, 1])
     with pytest.raises(JaxobsError, match="u at sample 1 is not a finite number"):
         read_measurements(tmp_path / "a.npz")

@@ -134,13 +134,13 @@ def run(args) -> int:
         raise JaxobsError("--estimator: nlpv needs the two-link arm's NLPV embedding; it does "
                           f"not run the --system {args.system!r} (use ekf, ekf-cd, ukf, iekf, mhe)")
     # the grid first (a system-free check), then the system, then the data against it
-    probe = read_measurements(args.data)
+    probe = read_measurements(args.data, missing=True)
     dt = uniform_step(probe.t, what=f"--data {args.data!r}",
                       needs=f"--estimator {args.estimator}")
     n_steps = probe.t.size - 1
     scenario = estimate_scenario(args.system, dt, n_steps * dt, args.variance)
     system = scenario.system
-    data = read_measurements(args.data, system)
+    data = read_measurements(args.data, system, missing=True)
     if out.suffix.lower() == ".csv" and data.y.shape[0] > 1:
         raise JaxobsError(f"--out: a CSV holds one series, --data has {data.y.shape[0]} "
                           "(write .npz)")
