@@ -114,9 +114,10 @@ def scenario():
 '''
 
 
-@pytest.mark.parametrize("estimator", ["ekf", "ekf-cd", "iekf", "ukf"])
+@pytest.mark.parametrize("estimator", ["ekf", "ekf-cd", "ukf"])
 def test_montecarlo_runs_a_general_model(estimator, tmp_path, monkeypatch, capsys):
-    """A StateSpaceModel (y = sin(angle), RK4 substeps) through `montecarlo --system`."""
+    """A StateSpaceModel (y = sin(angle), RK4 substeps) through `montecarlo --system` (iekf:
+    tests/estimators/test_peer_problems.py's Van der Pol through montecarlo)."""
     import sys
 
     name = "jaxobs_test_sin_pendulum"
