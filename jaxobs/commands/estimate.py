@@ -4,12 +4,14 @@
                     [--design design.json] [--x0-hat 0,0] [--P0 1] [--variance V]
 
 MODULE:FACTORY names a function (in MODULE.py in the working directory, or an installed
-package) that returns a jaxobs ControlAffineSystem or Scenario (``jaxobs.systems.loading``);
-without --system the paper's two-link arm runs. The data's t gives the sample time (it must be
-uniform and increasing); the data file format is in ``jaxobs.data``. The filters' Q and R follow
-the scenario's noise (``noise_statistics``: the factory's Scenario, or variance * I on the
-system's noise inputs E, D). The estimates are written as CSV or NPZ by --out's extension with
-the columns t and the system's state names.
+package) that returns a jaxobs ControlAffineSystem, StateSpaceModel (continuous or discrete
+time, any measurement function) or Scenario (``jaxobs.systems.loading``); without --system the
+paper's two-link arm runs. The data's t gives the sample time (it must be uniform and
+increasing); the data file format is in ``jaxobs.data``. An empty or nan output cell is a
+missing sample: ekf, ekf-cd, ukf and iekf skip that output's update (mhe and nlpv refuse such
+data). The filters' Q and R follow the scenario's noise (``noise_statistics``: the factory's
+Scenario, or variance * I on the system's noise inputs E, D). The estimates are written as CSV
+or NPZ by --out's extension with the columns t and the system's state names.
 """
 
 from __future__ import annotations
@@ -17,6 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from jaxobs._validation import JaxobsError
+
+#: the estimators that cannot skip a missing (NaN) sample
+NO_MISSING = ("mhe", "nlpv")
 
 
 def add_arguments(p):
@@ -29,13 +34,14 @@ def add_arguments(p):
     p.formatter_class = argparse.RawDescriptionHelpFormatter
 
     p.add_argument("--system", default=None, metavar="MODULE:FACTORY",
-                   help="a function returning a jaxobs ControlAffineSystem or Scenario, imported "
-                        "from the working directory or an installed package (default: the "
-                        "paper's two-link arm)")
+                   help="a function returning a jaxobs ControlAffineSystem, StateSpaceModel or "
+                        "Scenario, imported from the working directory or an installed package "
+                        "(default: the paper's two-link arm)")
     p.add_argument("--data", required=True, metavar="FILE",
                    help="measurements: .csv with a header naming t and the outputs (optional "
-                        "input columns u1.. or the system's input names), or .npz with t, y "
-                        "(N+1, p) or (S, N+1, p), optional u")
+                        "input columns u1.. or the system's input names; an empty or nan output "
+                        "cell is a missing sample), or .npz with t, y (N+1, p) or (S, N+1, p), "
+                        "optional u")
     p.add_argument("--estimator", required=True, choices=sorted(ESTIMATORS),
                    help="the estimator to run")
     p.add_argument("--design", default=None, metavar="FILE",
@@ -69,12 +75,9 @@ def parse_numbers(flag: str, text: str, sizes: tuple[int, ...]) -> np.ndarray:
 
 def covariance_from_flag(flag: str, text: str, n: int) -> np.ndarray:
     """--P0: a number c (c I), n diagonal entries, or n*n entries row by row; checked PD."""
-    from jaxobs._validation import check_pd
+    from jaxobs.study.config import covariance_from_entries
 
-    vals = parse_numbers(flag, text, tuple(dict.fromkeys((1, n, n * n))))
-    P0 = (vals[0] * np.eye(n) if vals.size == 1 and n > 1 else np.diag(vals)
-          if vals.size == n else vals.reshape(n, n))
-    return check_pd(flag, P0)
+    return covariance_from_entries(flag, parse_numbers(flag, text, (1, n, n * n)), n)
 
 
 def estimate_scenario(spec: str | None, dt: float, t_final: float, variance: float | None):
@@ -92,13 +95,9 @@ def estimate_scenario(spec: str | None, dt: float, t_final: float, variance: flo
 def estimator_options(args, n: int, dt: float) -> dict:
     """The estimator's options from --x0-hat, --P0, --solver, --mhe-dt, --horizon (n states,
     the data's sample time dt), each checked against the estimator it applies to."""
-    options = {}
-    if args.x0_hat is not None:
-        options["x0_hat"] = parse_numbers("--x0-hat", args.x0_hat, (n,))
-    if args.P0 is not None:
-        if args.estimator == "nlpv":
-            raise JaxobsError("--P0: the nlpv observer has no covariance")
-        options["P0"] = covariance_from_flag("--P0", args.P0, n)
+    from jaxobs.commands.montecarlo import initial_state_options
+
+    options = initial_state_options(args, n)
     if args.solver is not None:
         if args.estimator not in ("nlpv", "ekf-cd"):
             raise JaxobsError(f"--solver: applies to nlpv and ekf-cd, not {args.estimator}")
@@ -135,16 +134,22 @@ def run(args) -> int:
         raise JaxobsError("--estimator: nlpv needs the two-link arm's NLPV embedding; it does "
                           f"not run the --system {args.system!r} (use ekf, ekf-cd, ukf, iekf, mhe)")
     # the grid first (a system-free check), then the system, then the data against it
-    probe = read_measurements(args.data)
+    probe = read_measurements(args.data, missing=True)
     dt = uniform_step(probe.t, what=f"--data {args.data!r}",
                       needs=f"--estimator {args.estimator}")
     n_steps = probe.t.size - 1
     scenario = estimate_scenario(args.system, dt, n_steps * dt, args.variance)
     system = scenario.system
-    data = read_measurements(args.data, system)
+    data = read_measurements(args.data, system, missing=True)
     if out.suffix.lower() == ".csv" and data.y.shape[0] > 1:
         raise JaxobsError(f"--out: a CSV holds one series, --data has {data.y.shape[0]} "
                           "(write .npz)")
+    missing = np.isnan(data.y)
+    if missing.any() and args.estimator in NO_MISSING:
+        k, j = (int(i) for i in np.argwhere(missing)[0][1:])
+        raise JaxobsError(f"--data {args.data!r}: output {data.output_names[j]!r} is missing at "
+                          f"t = {data.t[k]:g}; --estimator {args.estimator} cannot skip missing "
+                          "samples (ekf, ekf-cd, ukf, iekf can)")
     options = estimator_options(args, system.n_states, dt)
     design = None
     if args.estimator == "nlpv":
@@ -160,6 +165,7 @@ def run(args) -> int:
     bad = int(np.sum(~np.all(np.isfinite(x_hat), axis=(1, 2))))
     print(f"{args.estimator}: {x_hat.shape[0]} series x {n_steps} steps (dt {dt:g} s) in "
           f"{extra['estimator_seconds']:.2f} s -> {out}"
+          + (f"; {int(missing.sum())} missing output sample(s) skipped" if missing.any() else "")
           + (f"; {bad} series diverged" if bad else ""))
     return 0
 

@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from jaxobs._validation import JaxobsError
-from jaxobs.study.config import StudyConfig
+from jaxobs.study.config import StudyConfig, check_rows_for_model, initial_options
 
 # ----------------------------------------------------------------------------- truth and bounds
 
@@ -33,8 +33,10 @@ def scenario_for(cfg: StudyConfig):
         if len(sc.x0) != n:
             raise JaxobsError(f"study: key 'scenario.x0' has {len(sc.x0)} entries, the system "
                               f"{cfg.system.factory!r} has {n} states")
-        return user_scenario(obj, dt=sc.dt, t_final=sc.t_final, x0=sc.x0, noise=sc.noise,
-                             variance=sc.variance, what=what)
+        scenario = user_scenario(obj, dt=sc.dt, t_final=sc.t_final, x0=sc.x0, noise=sc.noise,
+                                 variance=sc.variance, what=what)
+        check_rows_for_model(cfg, scenario.system)
+        return scenario
     return paper_scenario(noise=sc.noise, dt=sc.dt, t_final=sc.t_final, x0=sc.x0,
                           noise_maps=sc.noise_maps, variance=sc.variance)
 
@@ -335,6 +337,7 @@ def run_row(cfg: StudyConfig, row: Row, scenario, truth, designs: dict,
     chunk = min(chunk or DEFAULT_CHUNK, row.seeds)
     n_chunks = -(-row.seeds // chunk)
     mine = process_chunks(n_chunks)
+    options.update(initial_options(cfg, name))  # [scenario] x0_hat, P0
     # a process with no chunk of this row runs chunk 0 for the grid and contributes nothing
     t_hat, parts, extra = run_estimator_on_truth(
         name, scenario, truth.t, y, truth.u, design=design, study=cfg, progress=progress,

@@ -114,9 +114,10 @@ def scenario():
 '''
 
 
-@pytest.mark.parametrize("estimator", ["ekf", "ekf-cd", "iekf", "ukf"])
+@pytest.mark.parametrize("estimator", ["ekf", "ekf-cd", "ukf"])
 def test_montecarlo_runs_a_general_model(estimator, tmp_path, monkeypatch, capsys):
-    """A StateSpaceModel (y = sin(angle), RK4 substeps) through `montecarlo --system`."""
+    """A StateSpaceModel (y = sin(angle), RK4 substeps) through `montecarlo --system` (iekf:
+    tests/estimators/test_peer_problems.py's Van der Pol through montecarlo)."""
     import sys
 
     name = "jaxobs_test_sin_pendulum"
@@ -124,11 +125,15 @@ def test_montecarlo_runs_a_general_model(estimator, tmp_path, monkeypatch, capsy
     monkeypatch.chdir(tmp_path)
     monkeypatch.delitem(sys.modules, name, raising=False)
     argv = ["montecarlo", "--system", f"{name}:scenario", "--estimator", estimator,
-            "--seeds", "3", "--dt", "0.01", "--t-final", "0.2", "--out", "mc.json"]
+            "--seeds", "3", "--dt", "0.01", "--t-final", "0.2", "--x0-hat", "0.5,0",
+            "--P0", "0.01,1", "--out", "mc.json"]
     assert main(argv) == 0
     got = json.loads((tmp_path / "mc.json").read_text())
     assert got["state_names"] == ["angle", "rate"] and got["diverged"] == 0
-    assert 0 < got["windows"]["0-0.2"]["median"][0] < 0.2
+    assert got["filter"]["P0"] == [[0.01, 0.0], [0.0, 1.0]]
+    # started at the truth's angle with a small variance: angle error 0.050 (ekf) to 0.051
+    # (ukf); from the default x0_hat = 0, P0 = I the ekf's is 0.082
+    assert 0 < got["windows"]["0-0.2"]["median"][0] < 0.065
     if estimator != "ekf-cd":  # the filters' transition: the truth's scheme
         assert (got["filter"]["scheme"], got["filter"]["substeps"]) == ("rk4", 2)
     assert main(argv[:4] + ["nlpv"] + argv[5:]) == 2
@@ -154,3 +159,68 @@ def test_estimate_runs_a_general_model(tmp_path, monkeypatch):
     assert lines[0] == "t,angle,rate" and len(lines) == 22
     angle = np.array([float(r.split(",")[1]) for r in lines[1:]])
     assert np.max(np.abs(angle - 0.5 * np.cos(3.13 * t))) < 0.05
+
+
+TWO_OUTPUTS = '''
+import jax.numpy as jnp
+import numpy as np
+from jaxobs.simulate import Scenario
+from jaxobs.systems.model import StateSpaceModel
+
+
+def scenario():
+    model = StateSpaceModel(lambda x, u: jnp.array([x[1], -9.8 * jnp.sin(x[0])]), n_states=2,
+                            measurement=lambda x, u: jnp.array([jnp.sin(x[0]), x[1]]),
+                            state_names=("angle", "rate"))
+    return Scenario(model, [0.5, 0.0], 0.01, 1.0, "paper", np.diag([0.01] * 4), scheme="rk4")
+'''
+
+
+def test_estimate_skips_missing_samples(tmp_path, monkeypatch, capsys):
+    """Empty and nan output cells: the estimates equal the per-seed run (``base.run``) of the
+    same filter on y with NaN there (which skips exactly those outputs' updates:
+    tests/estimators/test_time_axis.py); the seeds-last runner gets the mask, not NaN."""
+    import sys
+
+    from jaxobs.estimators import ekf as E
+    from jaxobs.estimators import run as run_one
+
+    name = "jaxobs_test_two_outputs"
+    (tmp_path / f"{name}.py").write_text(TWO_OUTPUTS)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    t = np.arange(16) * 0.01
+    rng = np.random.default_rng(1)
+    y = np.stack([np.sin(0.5 * np.cos(3.13 * t)), -1.5 * np.sin(3.13 * t)], 1)
+    y += 0.05 * rng.normal(size=y.shape)
+    y[3, 1] = y[9, 0] = y[6] = np.nan
+    cell = [[("" if (k, j) == (3, 1) else "nan" if np.isnan(v) else repr(v))
+             for j, v in enumerate(row)] for k, row in enumerate(y.tolist())]
+    (tmp_path / "y.csv").write_text("t,s,r\n" + "".join(
+        f"{a!r},{b},{c}\n" for a, (b, c) in zip(t.tolist(), cell, strict=True)))
+    argv = ["estimate", "--system", f"{name}:scenario", "--data", "y.csv", "--estimator",
+            "ekf", "--x0-hat", "0.3,0", "--out", "x.csv"]
+    assert main(argv) == 0
+    assert "4 missing output sample(s) skipped" in capsys.readouterr().out
+    got = np.loadtxt(tmp_path / "x.csv", delimiter=",", skiprows=1)[:, 1:]
+    scenario = user_scenario(load_factory(f"{name}:scenario"), dt=0.01, t_final=0.15)
+    est = E.ekf(scenario.system, E.config_for(scenario))
+    want = run_one(est, y, t, x0_hat=np.array([0.3, 0.0])).x_hat
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("text, flags, message", [
+    ("t,angle_meas\n0,\n0.01,\n0.02,nan\n", [],
+     "output 'angle_meas' is missing \\(NaN\\) at every sample"),
+    ("t,angle_meas\n0,1\nnan,2\n0.02,3\n", [], "t at sample 1 is not a finite number"),
+    ("t,angle_meas\n0,1\n0.01,\n0.02,3\n", ["--estimator", "mhe"],
+     "output 'angle_meas' is missing at t = 0.01; --estimator mhe cannot skip missing"),
+])
+def test_estimate_refuses_unusable_gaps(user_module, tmp_path, capsys, text, flags, message):
+    (tmp_path / "y.csv").write_text(text)
+    argv = ["estimate", "--system", f"{user_module}:system", "--data", "y.csv", "--out",
+            "x.csv", "--estimator", "ekf", *flags]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err) and len(err.strip().splitlines()) == 1
