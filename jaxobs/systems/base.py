@@ -15,7 +15,10 @@ needs: a multi-affine function on a box is the multilinear interpolation of its 
 so an LMI that is affine in the matrices holds on the whole box once it holds at the vertices.
 
 Callables are static fields (hashed by identity): build a system once and reuse it, so that
-``jax.jit`` compiles once.
+``jax.jit`` compiles once. A control-affine system's drift and input matrix are pytrees
+(``pytree_function``): a ``jax.tree_util.Partial(f, params)`` keeps ``params`` as leaves (the
+arm's p1..p7), so new values of the same shapes reuse a compiled run and ``jax.grad`` /
+``jax.vmap`` reach them; a plain function is wrapped with no leaves (compared by identity).
 """
 
 from __future__ import annotations
@@ -25,11 +28,20 @@ from collections.abc import Callable, Sequence
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jax.tree_util import Partial
 from jaxtyping import Array, Float
 
 from jaxobs._validation import JaxobsError
 
 Monomial = tuple[int, ...]
+
+
+def pytree_function(fn: Callable) -> Callable:
+    """``fn`` as a pytree: itself when it is one (a ``jax.tree_util.Partial``, an
+    ``eqx.Module``), else ``Partial(fn)`` (no leaves; its treedef compares ``fn`` by identity)."""
+    if isinstance(fn, (Partial, eqx.Module)):
+        return fn
+    return Partial(fn)
 
 
 def _zero_input(t):
@@ -60,8 +72,9 @@ class ControlAffineSystem(ModelSizes):
     """x' = drift(x) + input_matrix(x) u + E w,  y = C x + D w.
 
     Attributes:
-        drift: fbar, (n,) -> (n,).
-        input_matrix: Bbar, (n,) -> (n, s).
+        drift: fbar, (n,) -> (n,); a pytree (``pytree_function``: the arrays of a
+            ``jax.tree_util.Partial`` are leaves).
+        input_matrix: Bbar, (n,) -> (n, s); a pytree likewise.
         C: (p, n) output matrix.
         E: (n, q) process-noise input map.
         D: (p, q) measurement-noise input map (the noise w of dimension q is shared; the
@@ -70,8 +83,8 @@ class ControlAffineSystem(ModelSizes):
         name: a label for the system (design files record it).
     """
 
-    drift: Callable = eqx.field(static=True)
-    input_matrix: Callable = eqx.field(static=True)
+    drift: Callable
+    input_matrix: Callable
     C: Float[Array, "p n"]
     E: Float[Array, "n q"]
     D: Float[Array, "p q"]
@@ -122,8 +135,8 @@ class ControlAffineSystem(ModelSizes):
         check_callable_shape("drift", drift, n, (n,))
         if n_inputs is not None:
             check_callable_shape("input_matrix", input_matrix, n, (n, n_inputs))
-        self.drift = drift
-        self.input_matrix = input_matrix
+        self.drift = pytree_function(drift)
+        self.input_matrix = pytree_function(input_matrix)
         self.C, self.E, self.D = C, E, D
         self.state_names = tuple(state_names or (f"x{i + 1}" for i in range(n)))
         if len(self.state_names) != n:

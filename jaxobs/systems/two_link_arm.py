@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+from jax.tree_util import Partial
 
 from jaxobs.systems.base import (
     ControlAffineSystem,
@@ -65,28 +66,37 @@ def arm_input_matrix(p: ArmParams, x):
     return jnp.vstack([jnp.zeros((2, 2), x.dtype), p.p7 * _mass_inverse(p, x[:2])])
 
 
-@functools.lru_cache(maxsize=32)
+def arm_params(params=ArmParams()) -> ArmParams:
+    """``params`` (an ``ArmParams`` or 7 numbers) as float64 array leaves (traced values stay
+    traced): what ``two_link_arm`` stores."""
+    if len(params) != len(ArmParams._fields):
+        from jaxobs._validation import JaxobsError
+
+        raise JaxobsError(f"params: expected the 7 numbers p1..p7, got {len(params)}")
+    return ArmParams(*(jnp.asarray(v, dtype=jnp.float64) for v in params))
+
+
 def two_link_arm(params: ArmParams = ArmParams(), noise: str = "separate") -> ControlAffineSystem:
     """The arm as a control-affine system with y = (q1, q2).
 
     noise: "separate" (w in R^6: process noise on every state, measurement noise on every
     output, E = [I4 0], D = [0 I2]; the EKF section) or "shared" (one scalar w with E = 1_4,
     D = 1_2; the NLPV section and Theorem 1's default).
-    Cached per (params, noise), so repeated calls reuse one jit compilation.
+    p1..p7 are array leaves of the system (``system.drift.args[0]``, an ``ArmParams`` of ()
+    arrays; ``arm_params_of``): a system with other values of the same shapes reuses a compiled
+    run, and ``jax.grad`` / ``jax.vmap`` reach them through any estimator built on it (build
+    the system inside the differentiated function, or differentiate the estimator's pytree).
     """
-    params = ArmParams(*map(float, params))
-    C = np.hstack([np.eye(2), np.zeros((2, 2))])
-    if noise == "separate":
-        E = D = None
-    elif noise == "shared":
-        E, D = np.ones((4, 1)), np.ones((2, 1))
-    else:
+    if noise not in ("separate", "shared"):
         from jaxobs._validation import JaxobsError
 
         raise JaxobsError(f"noise: expected 'separate' or 'shared', got {noise!r}")
+    p = arm_params(params)
+    C = np.hstack([np.eye(2), np.zeros((2, 2))])
+    E, D = (None, None) if noise == "separate" else (np.ones((4, 1)), np.ones((2, 1)))
     return ControlAffineSystem(
-        functools.partial(arm_drift, params),
-        functools.partial(arm_input_matrix, params),
+        Partial(arm_drift, p),
+        Partial(arm_input_matrix, p),
         C,
         E,
         D,
@@ -95,6 +105,11 @@ def two_link_arm(params: ArmParams = ArmParams(), noise: str = "separate") -> Co
         input_names=("tau1", "tau2"),
         name="two_link_arm",
     )
+
+
+def arm_params_of(system: ControlAffineSystem) -> ArmParams:
+    """The ``ArmParams`` leaves of a ``two_link_arm`` system."""
+    return system.drift.args[0]
 
 
 def _theta_from_angles(p: ArmParams, q):

@@ -93,3 +93,61 @@ def test_noise_maps():
     np.testing.assert_array_equal(np.asarray(sh.D), np.ones((2, 1)))
     with pytest.raises(ValueError, match="noise"):
         two_link_arm(noise="bogus")
+
+
+def arm_loglik_case():
+    """A short arm run (0.1 s, 2 seeds, a torque input) and the EKF's log-likelihood as a
+    function of the arm's parameters (the system built from them inside)."""
+    from jaxobs.estimators import ekf as E
+    from jaxobs.simulate import Scenario, simulate
+
+    def torque(t):
+        return jnp.stack([2.0 * jnp.sin(2.0 * t), 1.5 * jnp.cos(3.0 * t)])
+
+    sigma = np.diag([1.0] * 4 + [1e-4] * 2)
+    sc = Scenario(two_link_arm(), (1.0, 1.0, 1.0, 1.0), 1e-3, 0.1, "paper", sigma, torque)
+    tr = simulate(sc, 2)
+    cfg = E.config_for(sc, P0=0.01 * np.eye(4))
+
+    def loglik(params):
+        est = E.ekf(two_link_arm(params), cfg)
+        return jnp.sum(E.log_likelihood(est, tr.y, tr.t, tr.u, x0_hat=jnp.ones(4)))
+
+    return loglik
+
+
+def test_arm_parameters_are_leaves_new_values_do_not_recompile():
+    from jaxobs.systems.two_link_arm import arm_params_of
+
+    loglik = arm_loglik_case()
+    a, b = two_link_arm(ArmParams(p6=1.0)), two_link_arm(ArmParams(p6=3.0))
+    assert jax.tree.structure(a) == jax.tree.structure(b)  # the values are leaves
+    assert float(arm_params_of(b).p6) == 3.0
+    compiles = []
+
+    def count(event, seconds, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        first = float(loglik(ArmParams(p6=1.0, p7=1.25)))  # a first shape: compiles
+        n = len(compiles)
+        values = [float(loglik(ArmParams(p6=p6, p1=p1))) for p6, p1 in ((3.0, 5.0), (2.5, 6.0))]
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
+    assert n > 0 and len(compiles) == n and len({first, *values}) == 3
+
+
+def test_arm_parameter_gradient_and_vmap():
+    loglik = arm_loglik_case()
+
+    def of_p6(p6):
+        return loglik(ArmParams()._replace(p6=p6))
+
+    p6s, h = jnp.array([1.5, 2.0, 2.5]), 1e-4
+    values, grads = jax.jit(jax.vmap(jax.value_and_grad(of_p6)))(p6s)  # one compilation
+    np.testing.assert_allclose(values, [float(of_p6(float(v))) for v in p6s], rtol=1e-12)
+    fd = (float(of_p6(2.0 + h)) - float(of_p6(2.0 - h))) / (2 * h)
+    assert abs(float(grads[1]) - fd) <= 1e-6 * abs(fd), (grads, fd)
+    assert len({float(g) for g in grads}) == 3
