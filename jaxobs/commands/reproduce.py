@@ -3,11 +3,13 @@
     jaxobs reproduce [--config my.toml] [--seeds N] [--quick] [--no-figures] [--out results]
 
 Writes to --out: table1.md (the designs), table2.md and table2.csv (errors over seeds),
+consistency.md (NEES and NIS of the EKF, UKF and IEKF rows against their chi-square bands),
 results.json (every number, the configuration, versions, seeds, stage timings), design_*.json,
-the figures (states_<row>, nlpv_error, nlpv_shared_error, error_distribution, tradeoff; PNG and
-PDF) and manifest.json, written last (each file's size and SHA-256). The files appear only when
-the run is complete; files the previous run's manifest lists that this run does not write are
-removed (listed in the new manifest; study-like files of no manifest are left and listed).
+the figures (states_<row>, nlpv_error, nlpv_shared_error, error_distribution, tradeoff,
+consistency; PNG and PDF) and manifest.json, written last (each file's size and SHA-256). The
+files appear only when the run is complete; files the previous run's manifest lists that this
+run does not write are removed (listed in the new manifest; study-like files of no manifest are
+left and listed).
 Ctrl-C stops at the next stage or chunk of seeds (exit 130) and leaves --out as it was.
 Exit 3 when a stage failed (recorded in the tables).
 """

@@ -129,8 +129,8 @@ def fallback_extra(est) -> dict:
 # ------------------------------------------------------------------------------- built-ins
 
 
-def _ekf_config(scenario, study, u, solver: str | None, substeps: int | None, P0=None,
-                scheme: str | None = None):
+def filter_config(scenario, study, u, solver: str | None, substeps: int | None, P0=None,
+                  scheme: str | None = None):
     """The filters' ``EKFConfig``: the study file's statistics or the scenario's noise model;
     the transition's scheme and substeps default to the scenario's (its truth's)."""
     from jaxobs.estimators import ekf as E
@@ -164,7 +164,7 @@ def _ekf_build(form: str):
         from jaxobs.estimators import ekf as E
 
         _no_options(unused, form)
-        cfg = _ekf_config(scenario, study, u, solver, substeps, P0, scheme)
+        cfg = filter_config(scenario, study, u, solver, substeps, P0, scheme)
         make = E.ekf_seeds_last if form == "ekf" else E.ekf_cd_seeds_last
         est = make(scenario.system, cfg)
         extra = {"filter": {"form": "kalman-bucy" if form == "ekf" else "continuous-discrete",
@@ -662,7 +662,7 @@ def _filter_build(form: str):
         from jaxobs.estimators import ukf as UK
 
         _no_options(unused, form)
-        cfg = _ekf_config(scenario, study, u, None, substeps, P0, scheme)
+        cfg = filter_config(scenario, study, u, None, substeps, P0, scheme)
         if form == "ukf":
             est = UK.ukf_seeds_last(scenario.system, cfg)
             settings = {"form": "ukf", **UK.UKFParams()._asdict()}

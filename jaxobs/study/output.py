@@ -31,7 +31,8 @@ STAGING_PREFIX = ".jaxobs-staging-"
 #: Files a study writes (what an earlier run without a manifest may have left).
 STUDY_FILES = ("table1.md", "table2.md", "table2.csv", "results.json", "design_*.json",
                "states_*.png", "states_*.pdf", "*_error.png", "*_error.pdf",
-               "error_distribution.png", "error_distribution.pdf", "tradeoff.png", "tradeoff.pdf")
+               "error_distribution.png", "error_distribution.pdf", "tradeoff.png", "tradeoff.pdf",
+               "consistency.md", "consistency.png", "consistency.pdf")
 
 
 def check_output_dir(out_dir: str | os.PathLike) -> Path:

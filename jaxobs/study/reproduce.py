@@ -2,7 +2,8 @@
 
 ``reproduce(config, out_dir)`` runs the stages in order, each timed and reported; a stage that
 fails (an infeasible design, say) is recorded as failed in the tables and the rest still runs.
-Outputs in ``out_dir``: table1.md, table2.md, table2.csv, results.json (every number, the full
+Outputs in ``out_dir``: table1.md, table2.md, table2.csv, consistency.md (NEES and NIS of the
+filter rows, ``consistency_table``), results.json (every number, the full
 configuration, package versions, seeds, stage timings), the figures (PNG and PDF) and
 manifest.json, written last (``jaxobs.study.output``): the files are staged and moved into place
 only when the run is complete, so an interrupted or killed run leaves an earlier result intact.
@@ -92,12 +93,15 @@ def _windows(cfg: StudyConfig) -> list[tuple[float, float]]:
 
 def stage_count(cfg: StudyConfig) -> int:
     """How many stages ``reproduce`` runs for ``cfg``."""
+    from jaxobs.study.consistency_table import COVARIANCE_ROWS
     from jaxobs.study.stages import estimator_rows
 
     arm = not cfg.system.factory  # bounds and the sweep run for the arm only
-    # truth, (bounds, sweep), the designs of the NLPV rows, Table 1's methods, rows, figures
+    consistency = any(k in COVARIANCE_ROWS for k in cfg.estimators)
+    # truth, (bounds, sweep), the designs of the NLPV rows, Table 1's methods, rows,
+    # (consistency), figures
     return (2 + 2 * arm + len(cfg.design.methods) + len(estimator_rows(cfg))
-            + int(cfg.figures))
+            + int(consistency) + int(cfg.figures))
 
 
 def reproduce(cfg: StudyConfig, out_dir: str | os.PathLike, *,
@@ -204,11 +208,12 @@ def _run_stages(cfg: StudyConfig, files: ResultSet, progress) -> dict[str, Any]:
     results["table2"] = rows
     files.write_text("table2.md", table2_markdown(rows, labels))
     files.write_text("table2.csv", table2_csv(rows, labels))
+    results["consistency"] = consistency_stage(cfg, scenario, truth, files, log)
 
     if cfg.figures:
         figs = log.run("figures", lambda: stages.figures(cfg, stage, truth, single, rows, sweep,
                                                          labels))
-        results["figures"] = figs or []
+        results["figures"] = (figs or []) + results["consistency"].pop("figures", [])
     results["stage_seconds"] = log.timings
     results["failed_stages"] = log.failures
     results["total_seconds"] = time.perf_counter() - t_start
@@ -216,6 +221,31 @@ def _run_stages(cfg: StudyConfig, files: ResultSet, progress) -> dict[str, Any]:
     progress(f"study finished in {results['total_seconds']:.1f} s -> {files.out}"
              + (f" ({len(log.failures)} stage(s) failed)" if log.failures else ""))
     return results
+
+
+def consistency_stage(cfg: StudyConfig, scenario, truth, files: ResultSet, log: StageLog) -> dict:
+    """The NEES / NIS stage on the study's truth (``consistency_table.study_consistency``):
+    consistency.md and, with figures on, consistency.png / .pdf; returns results.json's
+    "consistency" entry ({"filters": [...], "figures": [...]}; {} without a covariance row)."""
+    from jaxobs.study import consistency_table as CT
+
+    if not any(k in CT.COVARIANCE_ROWS for k in cfg.estimators):
+        return {}
+
+    def run():
+        out = CT.study_consistency(cfg, scenario, truth, progress=log.chunk_done)
+        files.write_text("consistency.md", CT.consistency_markdown(out["filters"]))
+        figs = []
+        if cfg.figures:
+            from jaxobs.study.figures import save
+
+            figs = save(CT.consistency_figure(out["curves"], out["filters"]), files.stage,
+                        "consistency")
+        return {"filters": out["filters"], "figures": figs}
+
+    name = "consistency (NEES, NIS)"
+    got = log.run(name, run)
+    return got if got is not None else {"status": "failed: " + log.failures[name]}
 
 
 def _jsonable(v):

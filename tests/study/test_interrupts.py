@@ -78,8 +78,10 @@ def interrupted(tmp_path_factory):
 def test_sigint_in_every_stage_exits_130_and_leaves_the_earlier_result(interrupted):
     proc, rep, _ = interrupted
     assert rep is not None, proc.stderr[-2000:]  # no crash before the SIGKILL (was -11)
-    # truth, bounds, design, sweep, the NLPV rows' designs, the estimator row, figures
-    assert len(rep["stages"]) == 7 and "figures" in rep["stages"]
+    # truth, bounds, design, sweep, the NLPV rows' designs, the estimator row, the
+    # consistency (NEES, NIS) of its filter, figures
+    assert len(rep["stages"]) == 8 and "figures" in rep["stages"]
+    assert "consistency (NEES, NIS)" in rep["stages"]
     assert set(rep["runs"]) == set(rep["stages"])
     complete = sorted(rep["files"] + ["manifest.json"])
     assert any(f.startswith("states_") for f in complete)

@@ -58,6 +58,12 @@ def test_quick_study_writes_every_output(quick_run):
     for fig in ("states_ekf", "nlpv_error", "error_distribution", "tradeoff"):
         assert (out / f"{fig}.png").is_file() and (out / f"{fig}.pdf").is_file()
     assert (out / "design_nlpv_printed.json").is_file()
+    # NEES / NIS of every filter with a covariance, on the study's truth (8 seeds)
+    cons = {c["estimator"]: c for c in res["consistency"]["filters"]}
+    assert set(cons) == {"ekf", "ekf-cd", "ukf", "iekf"}
+    assert cons["ekf"]["nees"]["seeds"] == 8 and cons["ekf"]["nis"]["dof"] == 2
+    assert "consistency.png" in res["figures"] and (out / "consistency.pdf").is_file()
+    assert "| EKF (continuous-time) | 8 |" in (out / "consistency.md").read_text()
 
 
 def test_rerun_gives_identical_numbers_and_failures_are_reported(tmp_path):
