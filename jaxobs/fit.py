@@ -8,6 +8,9 @@ and sum). Each parameter leaf has a kind: "covariance" (SPD (n, n) matrix, log-C
 lower triangle of L = chol(P) with log of its diagonal, a vector (n (n + 1) / 2,)), "positive"
 (log) or "free" (identity). The optimizer runs on the unconstrained values; one jitted step,
 a Python loop over iterations for early stopping and progress (never over time or seeds).
+``gradient="forward"`` takes the gradient by forward mode (one JVP per unconstrained value,
+vmapped): for a handful of parameters through a long scan it compiles and runs faster than
+reverse mode (no residuals of the scan stored, no transpose); the numbers are the same.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import optax
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_positive
 
 KINDS = ("covariance", "positive", "free")
+GRADIENTS = ("reverse", "forward")
 
 
 class FitResult(NamedTuple):
@@ -71,7 +75,7 @@ def from_unconstrained(values, kinds=None):
 def fit(loglik: Callable, params, data, *, kinds=None,
         optimizer: optax.GradientTransformation | None = None, learning_rate: float = 0.05,
         max_iter: int = 1000, rtol: float = 1e-6, patience: int = 20, print_every: int = 0,
-        callback: Callable | None = None) -> FitResult:
+        callback: Callable | None = None, gradient: str = "reverse") -> FitResult:
     """Maximize ``loglik(params, data)`` over params (kinds as in `to_unconstrained`).
 
     Stops when |loss_i - loss_{i - patience}| <= rtol |loss_i| (converged), at max_iter, or at a
@@ -79,12 +83,14 @@ def fit(loglik: Callable, params, data, *, kinds=None,
     optax.adam(learning_rate); any optax transformation, also one with a line search
     (``optax.lbfgs()``: it is given the value, the gradient and the loss function).
     print_every > 0 prints a progress line every that many iterations;
-    callback(iteration, loss, params) is called at every iteration.
+    callback(iteration, loss, params) is called at every iteration. ``gradient``: "reverse"
+    (``jax.value_and_grad``) or "forward" (``forward_value_and_grad``; module docstring).
     """
     for name, value in (("max_iter", max_iter), ("patience", patience)):
         if isinstance(value, bool) or int(value) != value or value < 1:
             raise JaxobsError(f"{name}: expected a positive integer, got {value!r}")
     check_positive("rtol", rtol)
+    check_choice("gradient", gradient, GRADIENTS)
     _check_initial(params, kinds)
     opt = optax.adam(check_positive("learning_rate", learning_rate)) if optimizer is None \
         else optimizer
@@ -92,9 +98,12 @@ def fit(loglik: Callable, params, data, *, kinds=None,
     def loss(z, data):
         return -loglik(from_unconstrained(z, kinds), data)
 
+    value_and_grad = jax.value_and_grad(loss) if gradient == "reverse" else \
+        forward_value_and_grad(loss)
+
     @jax.jit
     def step(z, state, data):
-        value, grad = jax.value_and_grad(loss)(z, data)
+        value, grad = value_and_grad(z, data)
         # optimizers with a line search (optax.lbfgs) take the value and the loss function
         updates, state = opt.update(grad, state, z, value=value, grad=grad,
                                     value_fn=lambda v: loss(v, data))
@@ -124,6 +133,23 @@ def fit(loglik: Callable, params, data, *, kinds=None,
         print(f"fit: stopped after {len(losses)} iterations: {reason}", flush=True)
     return FitResult(from_unconstrained(last, kinds), np.array(losses), len(losses), converged,
                      reason)
+
+
+def forward_value_and_grad(fun: Callable) -> Callable:
+    """``jax.value_and_grad(fun)`` (w.r.t. the first argument, a pytree of arrays) by forward
+    mode: the JVPs along the unit vectors of the flattened argument, vmapped."""
+    from jax.flatten_util import ravel_pytree
+
+    def value_and_grad(z, *args):
+        flat, unravel = ravel_pytree(z)
+
+        def along(e):
+            return jax.jvp(lambda w: fun(unravel(w), *args), (flat,), (e,))
+
+        values, slopes = jax.vmap(along)(jnp.eye(flat.shape[0], dtype=flat.dtype))
+        return values[0], unravel(slopes)
+
+    return value_and_grad
 
 
 def _map(tree, kinds, maps: dict):

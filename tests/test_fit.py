@@ -108,3 +108,21 @@ def test_bad_kinds_and_initial_values_name_the_key():
         fit(ll, {"a": jnp.ones(2)}, None, patience=0)
     out = fit(ll, {"a": jnp.ones(2)}, None, max_iter=3)
     assert not out.converged and out.iterations == 3 and "max_iter (3)" in out.reason
+
+
+def test_forward_mode_gradient_equals_reverse_mode():
+    from jaxobs.fit import forward_value_and_grad
+
+    ys = simulate()[:4, :20]
+    z = to_unconstrained({"Q": 2 * Q_TRUE, "R": R_TRUE}, {"Q": "covariance", "R": "covariance"})
+
+    def loss(z, ys):
+        return kalman_loglik(from_unconstrained(z, {"Q": "covariance", "R": "covariance"}), ys)
+
+    v_rev, g_rev = jax.value_and_grad(loss)(z, ys)
+    v_fwd, g_fwd = jax.jit(forward_value_and_grad(loss))(z, ys)
+    assert abs(float(v_fwd) - float(v_rev)) <= 1e-12 * abs(float(v_rev))
+    for key in z:
+        np.testing.assert_allclose(g_fwd[key], g_rev[key], rtol=1e-10)
+    with pytest.raises(JaxobsError, match="gradient"):
+        fit(kalman_loglik, {"Q": Q_TRUE, "R": R_TRUE}, ys, gradient="backward")
