@@ -241,8 +241,9 @@ def consistency_figure(curves: dict, summaries: list[dict]):
                 ax.axhline(b, color="k", ls="--", lw=0.8)
             ax.set(title=f"{key.upper()} (dof {first['dof']}), mean over {first['seeds']} "
                          f"seeds; {100 * first['confidence']:.0f}% band dashed",
-                   xlabel="time [s]", yscale="log")
-            ax.legend(loc="upper right")
+                   xlabel="time [s]")
+            # below the panels, clear of the curves (filters that agree draw over each other)
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncols=2)
     return fig
 
 
