@@ -203,7 +203,9 @@ def consistency_markdown(summaries: list[dict]) -> str:
              "Per step the average over seeds of NEES = e^T P^-1 e (dof n) and NIS = r^T S^-1 r "
              "(dof p) against the two-sided chi-square band of that average (chi2(S dof) / S); "
              "a filter whose covariance is right stays inside at about the band's confidence "
-             "share of the steps, above it when P (S) is too small, below when too large.", "",
+             "share of the steps, above it when P (S) is too small, below when too large (NEES is "
+             "correlated from step to step: its excursions come in runs, so its share inside is "
+             "noisier than the NIS's).", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in summaries:
         parts = list(s.get("windows", {}).items())
