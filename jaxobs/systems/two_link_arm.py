@@ -84,8 +84,10 @@ def two_link_arm(params: ArmParams = ArmParams(), noise: str = "separate") -> Co
     D = 1_2; the NLPV section and Theorem 1's default).
     p1..p7 are array leaves of the system (``system.drift.args[0]``, an ``ArmParams`` of ()
     arrays; ``arm_params_of``): a system with other values of the same shapes reuses a compiled
-    run, and ``jax.grad`` / ``jax.vmap`` reach them through any estimator built on it (build
-    the system inside the differentiated function, or differentiate the estimator's pytree).
+    run, and ``jax.grad`` / ``jax.vmap`` reach them through any estimator built on it: build
+    the system inside the differentiated function, ``two_link_arm(ArmParams(p6=p6))`` (the
+    drift and the input matrix each hold the leaves, so a derivative w.r.t. the system's
+    pytree comes in two parts, one per function).
     """
     if noise not in ("separate", "shared"):
         from jaxobs._validation import JaxobsError
