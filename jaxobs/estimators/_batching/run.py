@@ -282,29 +282,26 @@ TIME_CHUNK = 128
 def _time_block(a, start, shift, size: int, axis: int):
     """``size`` rows of ``a`` along ``axis`` from row ``start + shift``: a slice at the clamped
     ``start`` rolled back by ``shift`` (rows past the end of ``a`` wrap around: they feed only
-    steps whose results are never written). Only the last block has a nonzero shift."""
+    steps whose results are never written). Only the last block has a nonzero shift; the roll
+    is index arithmetic fused into the copy that moves the seeds last (no ``cond``: each branch
+    of one was a copy of the block)."""
     idx = [0] * a.ndim
     idx[axis] = start
     sizes = list(a.shape)
     sizes[axis] = size
-    block = jax.lax.dynamic_slice(a, idx, sizes)
-    return jax.lax.cond(shift == 0, lambda b: b, lambda b: jnp.roll(b, -shift, axis=axis), block)
+    return jnp.roll(jax.lax.dynamic_slice(a, idx, sizes), -shift, axis=axis)
 
 
 def _write_block(buf, block, start, shift):
     """Write ``block`` (S, T, ...), rows k*T.. of the run, into ``buf`` (S, N+1, ...) at the
-    clamped ``start`` = k*T - shift, keeping the ``shift`` rows before k*T that ``buf`` holds."""
+    clamped ``start`` = k*T - shift, keeping the ``shift`` rows before k*T that ``buf`` holds.
+    One in-place update: the transpose, roll and selection fuse into it."""
     size = block.shape[1]
     idx = (0, start) + (0,) * (buf.ndim - 2)
-
-    def shifted(block):
-        old = jax.lax.dynamic_slice(buf, idx, (buf.shape[0], size, *buf.shape[2:]))
-        rolled = jnp.roll(block, shift, axis=1)
-        keep_old = (jnp.arange(size) < shift).reshape((1, size) + (1,) * (buf.ndim - 2))
-        return jnp.where(keep_old, old, rolled)
-
-    block = jax.lax.cond(shift == 0, lambda b: b, shifted, block)
-    return jax.lax.dynamic_update_slice(buf, block, idx)
+    old = jax.lax.dynamic_slice(buf, idx, (buf.shape[0], size, *buf.shape[2:]))
+    keep_old = (jnp.arange(size) < shift).reshape((1, size) + (1,) * (buf.ndim - 2))
+    return jax.lax.dynamic_update_slice(buf, jnp.where(keep_old, old,
+                                                       jnp.roll(block, shift, axis=1)), idx)
 
 
 def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
