@@ -279,41 +279,39 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
 TIME_CHUNK = 128
 
 
-def _time_block(a, start, shift, size: int, axis: int):
-    """``size`` rows of ``a`` along ``axis`` from row ``start + shift``: a slice at the clamped
-    ``start`` rolled back by ``shift`` (rows past the end of ``a`` wrap around: they feed only
-    steps whose results are never written). Only the last block has a nonzero shift; the roll
-    is index arithmetic fused into the copy that moves the seeds last (no ``cond``: each branch
-    of one was a copy of the block)."""
+def _time_block(a, start, size: int, axis: int):
+    """``size`` rows of ``a`` along ``axis`` from row ``start``."""
     idx = [0] * a.ndim
     idx[axis] = start
     sizes = list(a.shape)
     sizes[axis] = size
-    return jnp.roll(jax.lax.dynamic_slice(a, idx, sizes), -shift, axis=axis)
+    return jax.lax.dynamic_slice(a, idx, sizes)
 
 
 def _write_block(buf, block, start, shift):
-    """Write ``block`` (S, T, ...), rows k*T.. of the run, into ``buf`` (S, N+1, ...) at the
-    clamped ``start`` = k*T - shift, keeping the ``shift`` rows before k*T that ``buf`` holds.
-    One in-place update: the transpose, roll and selection fuse into it."""
+    """Write ``block`` (S, T, ...) into ``buf`` (S, N+1, ...) at rows ``start``.., keeping the
+    first ``shift`` rows that ``buf`` holds (the last block's overlap with the one before).
+    One in-place update: the transpose and the selection fuse into it."""
     size = block.shape[1]
     idx = (0, start) + (0,) * (buf.ndim - 2)
     old = jax.lax.dynamic_slice(buf, idx, (buf.shape[0], size, *buf.shape[2:]))
     keep_old = (jnp.arange(size) < shift).reshape((1, size) + (1,) * (buf.ndim - 2))
-    return jax.lax.dynamic_update_slice(buf, jnp.where(keep_old, old,
-                                                       jnp.roll(block, shift, axis=1)), idx)
+    return jax.lax.dynamic_update_slice(buf, jnp.where(keep_old, old, block), idx)
 
 
 def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
           chunk: int = TIME_CHUNK, extras=(None, None, None)):
     """y (S, N+1, p) -> x_hat (S, N+1, n), diagnostics (S, N+1, ...): one scan over blocks of
-    ``chunk`` time steps, each an inner scan of the step. ``extras``: (mask (S, N+1, p), R
+    ``chunk`` time steps, each an inner loop of the step. ``extras``: (mask (S, N+1, p), R
     (N+1, p, p), Q (N+1, n, n)), each None or carried block by block as y and u are.
 
     The step works on seeds-last arrays; the seeds-first input and output are transposed block
     by block (a block of a few steps stays in cache) instead of as whole arrays, which on
     XLA:CPU cost about a sixth of an EKF run. N+1 need not be a multiple of ``chunk``: the last
-    block is read and written at a clamped start, and its steps past the end are discarded.
+    block is read and written at the clamped start N+1-T, ``shift`` = k*T - start rows before
+    its first new step; step i of a block reads and writes row (i + shift) mod T of it (one
+    scalar index: no roll of the block), and the rows past the end (wrapped around, i >= T -
+    shift) are discarded.
     """
     n_seeds, n_time = y.shape[0], y.shape[1]
     size = min(chunk, n_time)
@@ -337,15 +335,27 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
         start = jnp.minimum(k * size, n_time - size)
         shift = k * size - start
         obs = Observation(
-            _time_block(t, start, shift, size, 0),
-            jnp.moveaxis(_time_block(y, start, shift, size, 1), 0, -1),  # (T, p, S)
-            None if u is None else _time_block(u, start, shift, size, 0),
-            None if mask is None else jnp.moveaxis(_time_block(mask, start, shift, size, 1),
-                                                   0, -1),
-            None if R is None else _time_block(R, start, shift, size, 0),
-            None if Q is None else _time_block(Q, start, shift, size, 0),
+            _time_block(t, start, size, 0),
+            jnp.moveaxis(_time_block(y, start, size, 1), 0, -1),  # (T, p, S)
+            None if u is None else _time_block(u, start, size, 0),
+            None if mask is None else jnp.moveaxis(_time_block(mask, start, size, 1), 0, -1),
+            None if R is None else _time_block(R, start, size, 0),
+            None if Q is None else _time_block(Q, start, size, 0),
         )
-        state, outs = jax.lax.scan(block_step, state, obs)
+
+        def inner(c, i):
+            state, outs = c
+            row = (i + shift) % size
+            ob = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(
+                a, row, keepdims=False), obs)
+            state, out = block_step(state, ob)
+            outs = jax.tree_util.tree_map(
+                lambda buf, o: jax.lax.dynamic_update_index_in_dim(buf, o, row, 0), outs, out)
+            return (state, outs), None
+
+        outs = jax.tree_util.tree_map(lambda a: jnp.zeros((size, *a.shape), a.dtype),
+                                      out_shapes)
+        (state, outs), _ = jax.lax.scan(inner, (state, outs), jnp.arange(size))
         bufs = jax.tree_util.tree_map(
             lambda buf, o: _write_block(buf, jnp.moveaxis(o, -1, 0), start, shift), bufs, outs)
         return (state, bufs), None
