@@ -331,7 +331,7 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
         lambda a: jnp.zeros((n_seeds, n_time, *a.shape[:-1]), a.dtype), out_shapes)
 
     def body(carry, k):
-        state, bufs = carry
+        state, bufs, outs = carry
         start = jnp.minimum(k * size, n_time - size)
         shift = k * size - start
         obs = Observation(
@@ -353,14 +353,15 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
                 lambda buf, o: jax.lax.dynamic_update_index_in_dim(buf, o, row, 0), outs, out)
             return (state, outs), None
 
-        outs = jax.tree_util.tree_map(lambda a: jnp.zeros((size, *a.shape), a.dtype),
-                                      out_shapes)
         (state, outs), _ = jax.lax.scan(inner, (state, outs), jnp.arange(size))
         bufs = jax.tree_util.tree_map(
             lambda buf, o: _write_block(buf, jnp.moveaxis(o, -1, 0), start, shift), bufs, outs)
-        return (state, bufs), None
+        return (state, bufs, outs), None
 
-    (_, bufs), _ = jax.lax.scan(body, (state0, bufs), jnp.arange(n_blocks))
+    # the block's output rows: every row is written by one of the block's steps, so the
+    # buffer is carried from block to block (zeroed once, not once per block)
+    outs = jax.tree_util.tree_map(lambda a: jnp.zeros((size, *a.shape), a.dtype), out_shapes)
+    (_, bufs, _), _ = jax.lax.scan(body, (state0, bufs, outs), jnp.arange(n_blocks))
     return bufs
 
 
