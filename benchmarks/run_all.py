@@ -202,16 +202,20 @@ def _missing(module: str) -> str | None:
 
 def _jax_pair(args, plain, fast, tr, nb: int):
     """Time the seeds-last ``fast`` estimator on all of tr and the plain one under vmap on the
-    first nb samples: (fast ns, plain ns per seed-step, fast x_hat, max |difference|)."""
+    first nb samples: (fast ns, plain ns per seed-step (wall), fast x_hat, max |difference|,
+    a note with the same ratio by process CPU time: on a loaded machine the wall ratio
+    mostly measures the other processes)."""
     from jaxobs.estimators import run_batched, run_seeds_last
 
     S, N1 = tr.y.shape[:2]
-    t_fast, x_fast = median_wall(lambda: run_seeds_last(fast, tr.y, tr.t, None).x_hat,
-                                 args.repeats)
-    t_p, x_p = median_wall(lambda: run_batched(plain, tr.y[:, :nb], tr.t[:nb], tr.u[:nb]).x_hat,
-                           args.repeats)
+    timer = _script("ekf")._time
+    t_fast, c_fast, x_fast = timer(lambda: run_seeds_last(fast, tr.y, tr.t, None).x_hat,
+                                   args.repeats)
+    t_p, c_p, x_p = timer(lambda: run_batched(plain, tr.y[:, :nb], tr.t[:nb], tr.u[:nb]).x_hat,
+                          args.repeats)
+    cf, cp = c_fast / (S * N1) * 1e9, c_p / (S * nb) * 1e9
     return (t_fast / (S * N1) * 1e9, t_p / (S * nb) * 1e9, x_fast,
-            max_diff(x_fast[:, :nb], x_p))
+            max_diff(x_fast[:, :nb], x_p), f"CPU time: {cf:,.0f} vs {cp:,.0f} ns, {cp / cf:.1f}x")
 
 
 def kalman_rows(args, sc, tr, notes: list[str]) -> list[Row]:
@@ -243,9 +247,10 @@ def kalman_rows(args, sc, tr, notes: list[str]) -> list[Row]:
 
     if "ekf" in which:
         plain, fast = bench_ekf._builders("ekf", sc, cfg.solver)
-        ns, plain_ns, x_fast, diff = _jax_pair(args, plain, fast, tr, nb)
+        ns, plain_ns, x_fast, diff, cpu = _jax_pair(args, plain, fast, tr, nb)
         label = "EKF (seeds-last)"
-        rows.append(Row(label, S, N1, ns, "plain vmap(jacfwd) JAX EKF", S, nb, plain_ns, diff))
+        rows.append(Row(label, S, N1, ns, "plain vmap(jacfwd) JAX EKF", S, nb, plain_ns, diff,
+                        cpu))
         dynamax_row("ekf", label, ns, x_fast, "dynamax EKF, vmap")
         why = _missing("filterpy")
         if why:
@@ -259,18 +264,18 @@ def kalman_rows(args, sc, tr, notes: list[str]) -> list[Row]:
                             nb, t_f / (ps * nb) * 1e9, max_diff(x_fast[:ps, :nb], x_f)))
 
     if "ukf" in which:
-        ns, plain_ns, x_fast, diff = _jax_pair(args, ukf(sysm, cfg), ukf_seeds_last(sysm, cfg),
-                                               tr, nb)
+        ns, plain_ns, x_fast, diff, cpu = _jax_pair(args, ukf(sysm, cfg),
+                                                    ukf_seeds_last(sysm, cfg), tr, nb)
         label = "UKF (seeds-last)"
-        rows.append(Row(label, S, N1, ns, "plain vmap JAX UKF", S, nb, plain_ns, diff))
+        rows.append(Row(label, S, N1, ns, "plain vmap JAX UKF", S, nb, plain_ns, diff, cpu))
         dynamax_row("ukf", label, ns, x_fast, "dynamax UKF, vmap")
 
     if "iekf" in which:
         it = args.iekf_iterations
-        ns, plain_ns, x_fast, diff = _jax_pair(args, iekf(sysm, cfg, it),
-                                               iekf_seeds_last(sysm, cfg, it), tr, nb)
+        ns, plain_ns, x_fast, diff, cpu = _jax_pair(args, iekf(sysm, cfg, it),
+                                                    iekf_seeds_last(sysm, cfg, it), tr, nb)
         label = f"IEKF, {it} it. (seeds-last)"
-        rows.append(Row(label, S, N1, ns, "plain vmap JAX IEKF", S, nb, plain_ns, diff))
+        rows.append(Row(label, S, N1, ns, "plain vmap JAX IEKF", S, nb, plain_ns, diff, cpu))
         dynamax_row("iekf", label, ns, x_fast, f"dynamax EKF num_iter={it}, vmap", it,
                     "another filter: dynamax conditions on y_k num_iter times")
     return rows
@@ -284,9 +289,9 @@ def nlpv_rows(args, notes: list[str]) -> list[Row]:
     S, N1 = tr.y.shape[:2]
     nb = min(args.peer_steps + 1, N1)
     plain, fast = _script("ekf")._builders("nlpv", sc, "tsit5")
-    ns, plain_ns, _, diff = _jax_pair(args, plain, fast, tr, nb)
+    ns, plain_ns, _, diff, cpu = _jax_pair(args, plain, fast, tr, nb)
     return [Row("NLPV observer (seeds-last)", S, N1, ns, "plain vmap JAX NLPV observer", S, nb,
-                plain_ns, diff, "paper's gains, shared noise")]
+                plain_ns, diff, f"paper's gains, shared noise; {cpu}")]
 
 
 def mhe_rows(args, notes: list[str]) -> list[Row]:
