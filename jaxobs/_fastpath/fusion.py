@@ -28,6 +28,12 @@ plan rests on:
 5. Float64 sin and cos are scalar libm calls (about 9.5 ns per element); ``trig.cis`` computes
    both as vectorized arithmetic in one pass (about 5 ns).
 
+6. A float64 division costs a few multiplies (vectorized ``vdivpd``); as its own level it costs
+   a ``materialize`` (a conditional, a zeroed buffer, a kernel): the filters' step is as fast
+   or faster with each division computed inside the stages that read it (the NLPV observer,
+   Tsit5, in three A/B runs under load 6-13: 1-4% less CPU by the minimum, 2-7% by the median;
+   the EKF and the UKF unchanged), so ``run.seeds_last_of`` plans without ``div`` as a level.
+
 On another backend or jax version these facts need measuring again (``benchmarks/ekf.py``).
 ``entries.barrier`` (``linalg.stage`` in a per-seed step) marks further stage boundaries.
 """
@@ -83,6 +89,10 @@ _EXPENSIVE = frozenset({
     "cbrt", "pow", "div", "rem", "erf", "erfc", "erf_inv", "lgamma", "digamma",
 })
 _INLINE = frozenset({"pjit", "jit", "closed_call", "core_call"})
+
+LEVEL_PRIMITIVES = _EXPENSIVE
+"""The primitives that start a level of ``staged`` by default (public: a caller may pass
+another set as ``levels``)."""
 
 
 class _Eqn:
@@ -163,7 +173,7 @@ def _bind(eqn, invals, dots_as_sums: bool):
 class _Plan:
     """A flattened jaxpr with the level of every expensive equation (see ``staged``)."""
 
-    def __init__(self, closed, stage: bool):
+    def __init__(self, closed, stage: bool, levels: frozenset = _EXPENSIVE):
         from jax.extend import core as jcore
 
         self.Literal = jcore.Literal
@@ -177,7 +187,7 @@ class _Plan:
                      default=0)
             prim = e.eqn.primitive
             if stage and (prim.name == "optimization_barrier"
-                          or (prim.name in _EXPENSIVE and not prim.multiple_results)):
+                          or (prim.name in levels and not prim.multiple_results)):
                 lv += 1
                 self.levels.setdefault(lv, []).append(i)
             for k in e.outs:
@@ -375,7 +385,8 @@ def _run_plan(plan: _Plan, args, dots_as_sums: bool):
     return _evaluate(plan, {**consts, **known}, plan.outvars, dots_as_sums, stacks)
 
 
-def staged(fun: Callable, *example_args, dots_as_sums: bool = True, stage: bool = True):
+def staged(fun: Callable, *example_args, dots_as_sums: bool = True, stage: bool = True,
+           levels: frozenset = LEVEL_PRIMITIVES):
     """``fun`` re-evaluated from its jaxpr with a fusion plan suited to XLA on CPU.
 
     XLA:CPU fuses every producer into each of its consumers and so recomputes a ``sin`` (or a
@@ -390,10 +401,12 @@ def staged(fun: Callable, *example_args, dots_as_sums: bool = True, stage: bool 
     With ``dots_as_sums`` every ``dot_general`` becomes broadcast products and unrolled sums
     (``without_dots``). The values are the same operations in the same order: identical up to
     the order of additions in the rewritten dots and the last ulp or two of sin and cos.
+    ``levels``: the primitives that start a level (default ``LEVEL_PRIMITIVES``); one left out
+    is computed inside each stage that uses it (``run.seeds_last_of`` leaves out ``div``).
     """
     closed = jax.make_jaxpr(fun)(*example_args)
     out_tree = jax.tree_util.tree_structure(jax.eval_shape(fun, *example_args))
-    plan = _Plan(closed, stage)
+    plan = _Plan(closed, stage, frozenset(levels))
 
     def wrapped(*args):
         flat = jax.tree_util.tree_leaves(args)

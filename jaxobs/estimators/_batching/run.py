@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxobs._fastpath.fusion import MAX_STACK, stack_rows, staged
+from jaxobs._fastpath.fusion import LEVEL_PRIMITIVES, MAX_STACK, stack_rows, staged
 from jaxobs.estimators._batching import entries as B
 from jaxobs.estimators._batching import entrywise as EW
 from jaxobs.estimators.base import (
@@ -48,6 +48,11 @@ class SeedsLastEstimator(Estimator):
     state_of: Callable = eqx.field(static=True, default=lambda state: state)
 
 
+# the primitives that start a level of a filter step's fusion plan: a division is computed
+# inside the stages that read it (``fusion``, fact 6)
+STEP_LEVELS = LEVEL_PRIMITIVES - {"div"}
+
+
 def staged_step(raw_step: Callable, cache: dict, *args):
     """``raw_step(*args)`` through ``fusion.staged``, the plan built once per argument shapes
     (kept in ``cache``, a dict the caller owns). Use it inside a seeds-last ``step``."""
@@ -55,7 +60,7 @@ def staged_step(raw_step: Callable, cache: dict, *args):
                 for a in jax.tree_util.tree_leaves(args, is_leaf=lambda a: a is None))
     if key not in cache:
         spec = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), args)
-        cache[key] = staged(raw_step, *spec)
+        cache[key] = staged(raw_step, *spec, levels=STEP_LEVELS)
     return cache[key](*args)
 
 
