@@ -166,9 +166,11 @@ def ekf_consistency(scenario, seeds: int, *, chunk: int = 100, config=None, x0_h
 def study_consistency(cfg, scenario, truth, *, chunk: int = 100, progress=None) -> dict:
     """NEES and NIS of the study ``cfg``'s rows in ``COVARIANCE_ROWS`` on its ``truth`` (all
     ``cfg.seeds.count`` seeds; each filter as its Table 2 row runs it: the study's [ekf]
-    statistics, estimate started at zero): {"filters": [summary per row], "curves": {row:
-    curves}} (``summarize``, windows of ``cfg.scenario.windows``). ``progress(done, total)``
-    after each chunk (total: seeds times filters)."""
+    statistics, started at [scenario] x0_hat and P0 where given, else at zero and [ekf] p0):
+    {"filters": [summary per row], "curves": {row: curves}} (``summarize``, windows of
+    ``cfg.scenario.windows``). ``progress(done, total)`` after each chunk (total: seeds times
+    filters)."""
+    from jaxobs.study.config import initial_options
     from jaxobs.study.montecarlo import filter_config
 
     names = [k for k in cfg.estimators if k in COVARIANCE_ROWS]
@@ -178,10 +180,11 @@ def study_consistency(cfg, scenario, truth, *, chunk: int = 100, progress=None) 
     windows = [tuple(map(float, w)) for w in cfg.scenario.windows]
     out = {"filters": [], "curves": {}}
     for i, name in enumerate(names):
-        fc = filter_config(scenario, cfg, truth.u, None, None)
+        start_at = initial_options(cfg, name)  # [scenario] x0_hat, P0 as the row has them
+        fc = filter_config(scenario, cfg, truth.u, None, None, P0=start_at.get("P0"))
         u = truth.u if fc.use_input else None
         run = squares_runner(covariance_filter(name, scenario.system, fc), truth.t, u,
-                             np.zeros(n), chunk)
+                             start_at.get("x0_hat", np.zeros(n)), chunk)
         parts = []
         for start in range(0, n_seeds, chunk):
             parts.append(run(truth.y[start:start + chunk], truth.x[start:start + chunk]))

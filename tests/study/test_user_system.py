@@ -157,6 +157,10 @@ def test_reproduce_runs_a_discrete_nonlinear_model(discrete_study, tmp_path):
         # from x0_hat = 0 with that P0 they are (0.092, 0.226)
         med = np.median(row["per_seed"]["0-1"], axis=0)
         assert med[0] < 0.03 and med[1] < 0.1
+    # the consistency stage starts its filters where the rows start them
+    nees = {f["estimator"]: f["nees"]["mean"] for f in res["consistency"]["filters"]}
+    # (x0_hat, P0): time-averaged NEES 2.9 for both, against 16.1 for the ekf started at zero
+    assert set(nees) == {"ekf", "iekf"} and max(nees.values()) < 5.0
 
 
 def test_rows_that_cannot_take_the_model_are_refused(discrete_study):
