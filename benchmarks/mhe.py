@@ -2,6 +2,7 @@
 
     python benchmarks/mhe.py            # the full run (a few minutes on 2 CPU cores)
     python benchmarks/mhe.py --quick    # fewer seeds, shorter runs (a smoke test)
+    python benchmarks/mhe.py --fine     # only the dt = 0.001 rows (100 seeds, 15 s), timed
 
 Prints, all measured in this run (medians of repeats where a run is short):
 1. jaxobs MHE (default config: the paper's weights, Euler, the optax Gauss-Newton chain) per
@@ -210,10 +211,33 @@ def fmt(v):
     return " ".join(f"{x:.4f}" for x in v)
 
 
+def fine_rows(seeds: int = 100, t_final: float = 15.0) -> int:
+    """The dt = 0.001 rows alone: the paper's weights and the noise-model weights, 100 seeds
+    over 15 s, compile and run timed apart, with the run's process CPU time and the load."""
+    sc = paper_scenario(t_final=t_final)
+    tr = simulate(sc, seeds)
+    for name, cfg in (("paper weights", mhe.MHEConfig(mhe_dt=0.001)),
+                      ("noise-model weights", mhe.noise_model_config(sc, 0.001))):
+        load = os.getloadavg()[0]
+        res, comp, run, cpu = aot_run(cfg, sc.system, tr)
+        st = mhe.convergence_statistics(res.diagnostics)
+        print(f"dt = 0.001, {name}: {seeds} seeds x {res.x_hat.shape[1]} steps: {comp:.1f} s "
+              f"compile + {run:.1f} s run = {comp + run:.1f} s [target < 45 s: "
+              f"{'PASS' if comp + run < 45 else 'FAIL'}]; run CPU {cpu:.1f} s; load "
+              f"{load:.1f} -> {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; converged "
+              f"{st['converged_share']:.4f}, iterations mean {st['iterations_mean']:.2f}",
+              flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer seeds and windows")
+    ap.add_argument("--fine", action="store_true",
+                    help="only the dt = 0.001 rows (compile + run wall, run CPU time, load)")
     args = ap.parse_args(argv)
+    if args.fine:
+        return fine_rows()
     quick = args.quick
     s_coarse, s_fine = (100, 10) if quick else (1000, 100)
     t_fine = 3.0 if quick else 15.0

@@ -53,7 +53,7 @@ def unrolled_run(config: MHEConfig, system, data, iterations: int):
 
             z, _ = jax.lax.scan(gauss_newton, z0, None, length=iterations)
             x_hat = z[jnp.minimum(st.count, config.horizon)]
-            return MHEState(z, window, st.count + 1, st.x_bar0, x_a, P), x_hat
+            return MHEState(z, window, st.count + 1, st.x_bar0, x_a, P, st.nodes), x_hat
 
         st0 = mhe_init(config, system, jnp.zeros(system.n_states))
         return jax.lax.scan(body, st0, (y, data.u))[1]

@@ -222,11 +222,26 @@ class WindowData(NamedTuple):
 
 
 class Model(NamedTuple):
-    """The discrete model: transition F(x, u) -> (n,) and the output matrix C (p, n) of the
-    linear output h(x) = C x (a ``ControlAffineSystem``'s); static, C a numpy constant."""
+    """The window's discrete model: transition F(x, u) -> (n,) and the output, either linear,
+    ``output_matrix`` C (p, n) a numpy constant (h(x) = C x: the fast path, C's zeros skipped in
+    the blocks), or a function ``output`` h(x, u) -> (p,) (``output_matrix`` None: its Jacobian
+    at every node in the Gauss-Newton blocks, its curvature in the exact Hessian). Static."""
 
     transition: Callable
-    output_matrix: np.ndarray
+    output_matrix: np.ndarray | None
+    output: Callable | None = None
+
+
+def is_linear_output(model: Model) -> bool:
+    """Whether the model's output is the constant linear map C x (the fast path)."""
+    return model.output_matrix is not None
+
+
+def node_outputs(model: Model, z, u):
+    """h at the nodes z (K, n), u (K, s): (K, p)."""
+    if is_linear_output(model):
+        return z @ model.output_matrix.T
+    return point_nodes(model.output, z, u)
 
 
 def residuals(model: Model, z, d: WindowData):
@@ -234,30 +249,37 @@ def residuals(model: Model, z, d: WindowData):
     r0 = z[0] - d.x_bar
     fz = jax.vmap(model.transition)(z[:-1], d.u[:-1])
     rw = z[1:] - fz
-    rv = d.y - z @ model.output_matrix.T
+    rv = d.y - (z @ model.output_matrix.T if is_linear_output(model)
+                else jax.vmap(model.output)(z, d.u))
     return r0, rw, rv
 
 
-def _point(transition, jacobian: bool):
+def _point(fn, jacobian: bool):
     def point(x, u):
-        return _value_and_jac(lambda xx: transition(xx, u), x) if jacobian else transition(x, u)
+        return _value_and_jac(lambda xx: fn(xx, u), x) if jacobian else fn(x, u)
 
     return point
 
 
-def transition_nodes(model: Model, x, u, jacobian: bool = False):
-    """F at the nodes x (P, n), u (P, s): F (P, n), with ``jacobian`` also dF/dx (P, n, n).
+def point_nodes(fn: Callable, x, u, jacobian: bool = False, seeds_last: bool = True):
+    """fn(x_i, u_i) at the nodes x (P, n), u (P, s): (P, m), with ``jacobian`` also the
+    Jacobians d fn / dx (P, m, n) (forward mode).
 
     Under ``vmap`` (the seeds) on the CPU backend the batch of points is evaluated seeds-last
     through the fusion plan of ``_fastpath.fusion.staged`` (each transcendental once per point,
     float64 sin and cos vectorized, products as sums): about half the time of the vmapped
     forward-mode Jacobian. Same values up to the last ulp or two of sin and cos. Derivatives
-    (``jvp``, ``grad``) are those of the plain vmapped evaluation.
+    (``jvp``, ``grad``) are those of the plain vmapped evaluation. ``seeds_last`` False: the
+    plain evaluation under ``vmap`` too (cheaper to compile: for what runs once per run or only
+    in derivatives).
     """
-    point = _point(model.transition, jacobian)
+    point = _point(fn, jacobian)
 
     def plain(x, u):
         return jax.vmap(point)(x, u)
+
+    if not seeds_last:
+        return plain(x, u)
 
     fast = custom_vmap(plain)
 
@@ -287,6 +309,12 @@ def transition_nodes(model: Model, x, u, jacobian: bool = False):
     return nodes(x, u)
 
 
+def transition_nodes(model: Model, x, u, jacobian: bool = False):
+    """F at the nodes x (P, n), u (P, s): F (P, n), with ``jacobian`` also dF/dx (P, n, n)
+    (``point_nodes``)."""
+    return point_nodes(model.transition, x, u, jacobian)
+
+
 def _quad(W, r):
     """[sum_j W[i][j] r[j]]_i for entries W (n x n) and r (n)."""
     n = len(r)
@@ -303,13 +331,16 @@ def _output_rows(C: np.ndarray, z: list):
     return rows
 
 
-def _cost_terms(model: Model, z, fz, d: WindowData):
-    """The residual entries and their weighted copies (lists over the state / output entries)."""
+def _cost_terms(model: Model, z, fz, d: WindowData, hz=None):
+    """The residual entries and their weighted copies (lists over the state / output entries);
+    ``hz`` (K, p) the outputs at the nodes (None: the linear output C z, zeros skipped)."""
     n = z.shape[-1]
     zi = [z[:, i] for i in range(n)]
     r0 = [zi[i][0] - d.x_bar[i] for i in range(n)]
     rw = [zi[i][1:] - fz[:, i] for i in range(n)]
-    rv = [d.y[:, a] - h for a, h in enumerate(_output_rows(model.output_matrix, zi))]
+    rows = (_output_rows(model.output_matrix, zi) if hz is None
+            else [hz[:, a] for a in range(hz.shape[-1])])
+    rv = [d.y[:, a] - h for a, h in enumerate(rows)]
     Wr0 = _quad(entries(d.prior_weight), r0)
     Wrw = _quad(entries(d.process_weight), rw)
     Wrv = [d.mask * w for w in _quad(entries(d.measurement_weight), rv)]
@@ -321,7 +352,8 @@ def _cost_terms(model: Model, z, fz, d: WindowData):
 def window_cost(model: Model, z, d: WindowData):
     """J(z) (the module docstring's cost, no factor 1/2)."""
     fz = transition_nodes(model, z[:-1], d.u[:-1])
-    return _cost_terms(model, z, fz, d)[0]
+    hz = None if is_linear_output(model) else point_nodes(model.output, z, d.u)
+    return _cost_terms(model, z, fz, d, hz)[0]
 
 
 def _value_and_jac(fun, x):
@@ -341,29 +373,72 @@ class Linearization(NamedTuple):
     off: Array
 
 
-def linearize(model: Model, z, d: WindowData) -> Linearization:
-    """Cost, gradient and Gauss-Newton Hessian (block tridiagonal) of J/2 at z.
+class NodeModel(NamedTuple):
+    """The model at a window's nodes z (K, n): F (K-1, n) and dF/dx (K-1, n, n) at the
+    intervals' first nodes; h (K, p) and dh/dx (K, p, n) at every node (both None for the
+    linear output). What ``linearize`` evaluates; the rest is arithmetic (``assemble``)."""
 
-    The small matrix products are written entry by entry ((K,) arrays per entry; the output
-    matrix C a constant, its zeros skipped): under vmap they fuse into a few loops, where
-    batched (n, n) products and reductions over short axes run slowly on CPU.
+    fz: Array
+    A: Array
+    hz: Array | None = None
+    H: Array | None = None
+
+
+def model_at_nodes(model: Model, z, u, seeds_last: bool = True) -> NodeModel:
+    """The ``NodeModel`` at z (K, n) with the inputs u (K, s) (``seeds_last``: ``point_nodes``)."""
+    fz, A = point_nodes(model.transition, z[:-1], u[:-1], True, seeds_last)
+    if is_linear_output(model):
+        return NodeModel(fz, A)
+    hz, H = point_nodes(model.output, z, u, True, seeds_last)
+    return NodeModel(fz, A, hz, H)
+
+
+def linearize(model: Model, z, d: WindowData, seeds_last: bool = True) -> Linearization:
+    """Cost, gradient and Gauss-Newton Hessian (block tridiagonal) of J/2 at z (``assemble``
+    of ``model_at_nodes``)."""
+    return assemble(model, z, d, model_at_nodes(model, z, d.u, seeds_last))
+
+
+def assemble(model: Model, z, d: WindowData, nodes: NodeModel) -> Linearization:
+    """The ``Linearization`` at z from the model's values and Jacobians there (``nodes``).
+
+    The small matrix products are written entry by entry ((K,) arrays per entry; a linear
+    output's C a constant, its zeros skipped; a nonlinear output's Jacobian H_i per node):
+    under vmap they fuse into a few loops, where batched (n, n) products and reductions over
+    short axes run slowly on CPU.
     """
     K, n = z.shape
-    fz, A = transition_nodes(model, z[:-1], d.u[:-1], jacobian=True)
-    cost, Wr0, Wrw, Wrv = _cost_terms(model, z, fz, d)
-    C = model.output_matrix
-    p = C.shape[0]
-    Ae = entries(A)  # [i][j] (K-1,)
+    cost, Wr0, Wrw, Wrv = _cost_terms(model, z, nodes.fz, d, nodes.hz)
+    Ae = entries(nodes.A)  # [i][j] (K-1,)
     Ww, Wv, P = entries(d.process_weight), entries(d.measurement_weight), entries(d.prior_weight)
     m = d.mask
     zero1 = jnp.zeros((1,), z.dtype)
+    if is_linear_output(model):
+        C = model.output_matrix
+        p = C.shape[0]
+
+        def HtWrv(i):  # (H^T Wv rv)_i, zeros of C skipped
+            return [C[a, i] * Wrv[a] for a in range(p) if C[a, i] != 0.0]
+
+        def HtWvH(i, j):
+            return [C[a, i] * C[b, j] * Wv[a][b] for a in range(p) for b in range(p)
+                    if C[a, i] != 0.0 and C[b, j] != 0.0]
+    else:
+        He = [[nodes.H[:, a, j] for j in range(n)] for a in range(nodes.H.shape[1])]  # (K,)
+        p = len(He)
+        WvH = [[sum(Wv[a][b] * He[b][j] for b in range(p)) for j in range(n)] for a in range(p)]
+
+        def HtWrv(i):
+            return [He[a][i] * Wrv[a] for a in range(p)]
+
+        def HtWvH(i, j):
+            return [He[a][i] * WvH[a][j] for a in range(p)]
     grad = []
     for i in range(n):
         AtWrw = sum(Ae[k][i] * Wrw[k] for k in range(n))
         g = (jnp.concatenate([Wr0[i][None], Wrw[i]]) - jnp.concatenate([AtWrw, zero1]))
-        for a in range(p):
-            if C[a, i] != 0.0:
-                g = g - C[a, i] * Wrv[a]
+        for t in HtWrv(i):
+            g = g - t
         grad.append(g)
     WA = [[sum(Ww[i][k] * Ae[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
     diag = [[None] * n for _ in range(n)]
@@ -372,26 +447,34 @@ def linearize(model: Model, z, d: WindowData) -> Linearization:
             AtWA = sum(Ae[k][i] * WA[k][j] for k in range(n))
             d_ij = (jnp.concatenate([P[i][j][None], jnp.broadcast_to(Ww[i][j], (K - 1,))])
                     + jnp.concatenate([AtWA, zero1]))
-            cwc = [C[a, i] * C[b, j] * Wv[a][b] for a in range(p) for b in range(p)
-                   if C[a, i] != 0.0 and C[b, j] != 0.0]
-            if cwc:
-                d_ij = d_ij + m * sum(cwc[1:], cwc[0])
+            hwh = HtWvH(i, j)
+            if hwh:
+                d_ij = d_ij + m * sum(hwh[1:], hwh[0])
             diag[i][j] = d_ij
     off = [[-WA[j][i] for j in range(n)] for i in range(n)]  # H[i, i+1] = -A_i^T Ww
     return Linearization(cost, jnp.stack(grad, -1), stack_entries(diag), stack_entries(off))
 
 
 def exact_hessian_blocks(model: Model, z, d: WindowData):
-    """Blocks of the exact Hessian of J/2: Gauss-Newton blocks plus second-order model terms."""
-    lin = linearize(model, z, d)
-    _, rw, _ = residuals(model, z, d)
+    """Blocks of the exact Hessian of J/2: Gauss-Newton blocks plus second-order model terms
+    (of F, and of h when the output is nonlinear); the model evaluated the plain way (this runs
+    in derivatives only)."""
+    lin = linearize(model, z, d, seeds_last=False)
+    _, rw, rv = residuals(model, z, d)
     Wrw = mv(d.process_weight, rw)
 
-    def curv_f(x, u, lam):
-        return jax.hessian(lambda xx: lam @ model.transition(xx, u))(x)
+    def curvature(fn):
+        def curv(x, u, lam):
+            return jax.hessian(lambda xx: lam @ fn(xx, u))(x)
 
-    curv = jax.vmap(curv_f)(z[:-1], d.u[:-1], Wrw)
-    return lin.diag - jnp.concatenate([curv, jnp.zeros_like(curv[:1])], axis=0), lin.off
+        return curv
+
+    curv = jax.vmap(curvature(model.transition))(z[:-1], d.u[:-1], Wrw)
+    diag = lin.diag - jnp.concatenate([curv, jnp.zeros_like(curv[:1])], axis=0)
+    if not is_linear_output(model):
+        Wrv = mv(d.measurement_weight, rv) * d.mask[:, None]
+        diag = diag - jax.vmap(curvature(model.output))(z, d.u, Wrv)
+    return diag, lin.off
 
 
 def grad_half(model: Model, z, d: WindowData):

@@ -43,12 +43,24 @@ import numpy as np
 from jaxtyping import Array
 
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_shape
-from jaxobs.estimators._mhe_solvers import Model, WindowData, window_cost
+from jaxobs.estimators._mhe_solvers import (
+    Model,
+    NodeModel,
+    WindowData,
+    is_linear_output,
+    model_at_nodes,
+    point_nodes,
+    window_cost,
+)
 from jaxobs.estimators.base import EstimateResult, Estimator, Observation, StepOutput
-from jaxobs.estimators.mhe_optax import SOLVERS, SolveInfo, SolverSpec, solve_window
-from jaxobs.systems.base import ControlAffineSystem
+from jaxobs.estimators.integrate import SCHEMES, check_positive_int, tableau_for, transition
+from jaxobs.estimators.mhe_optax import SOLVERS, SolveInfo, SolverSpec, solve_window_warm
+from jaxobs.estimators.updates import measurement_update, output_function
+from jaxobs.systems.model import dynamics_of, is_discrete
 
-DISCRETISATIONS = ("rk4", "euler")
+#: the schemes of a continuous model's F over one MHE step (``integrate``: Euler, "rk4",
+#: diffrax's explicit Runge-Kutta tableaux), each with ``substeps`` steps
+DISCRETISATIONS = SCHEMES
 SOLVER_NAMES = tuple(SOLVERS)
 ARRIVALS = ("fixed", "ekf")
 
@@ -63,7 +75,10 @@ class MHEConfig(eqx.Module):
     Attributes:
         horizon: N >= 1, the number of process-noise intervals in a window (N+1 nodes).
         mhe_dt: the MHE sample time, a whole multiple of the measurement sample time.
-        discretisation: "rk4" or "euler" (the paper's), the model F at mhe_dt.
+        discretisation: the scheme of F over mhe_dt for a continuous-time model
+            (``integrate.SCHEMES``: "euler", the paper's, "rk4", or a diffrax tableau such as
+            "tsit5"); unused for a discrete-time model (F is its map).
+        substeps: integration steps of ``discretisation`` per MHE step (continuous models).
         solver: the window solver (``mhe_optax``): "gauss-newton" (the block-tridiagonal
             Gauss-Newton direction chained with optax's backtracking line search), "lbfgs"
             (optax.lbfgs preconditioned by the same block-tridiagonal Hessian) or
@@ -94,6 +109,7 @@ class MHEConfig(eqx.Module):
     damping: float = eqx.field(static=True)
     arrival: str = eqx.field(static=True)
     step_tol: float = eqx.field(static=True)
+    substeps: int = eqx.field(static=True)
 
     def __init__(
         self,
@@ -111,12 +127,14 @@ class MHEConfig(eqx.Module):
         damping: float = 0.0,
         arrival: str = "fixed",
         step_tol: float = 1e-12,
+        substeps: int = 1,
     ):
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
             raise JaxobsError(f"horizon: expected an integer >= 1, got {horizon!r}")
         if not (np.isfinite(mhe_dt) and mhe_dt > 0):
             raise JaxobsError(f"mhe_dt: expected a positive finite number, got {mhe_dt!r}")
         check_choice("discretisation", discretisation, DISCRETISATIONS)
+        substeps = check_positive_int("substeps", substeps)
         check_choice("solver", solver, SOLVER_NAMES)
         check_choice("arrival", arrival, ARRIVALS)
         if max_iters is None:
@@ -147,6 +165,7 @@ class MHEConfig(eqx.Module):
         self.damping = float(damping)
         self.arrival = arrival
         self.step_tol = float(step_tol)
+        self.substeps = substeps
 
     @classmethod
     def from_log_weights(cls, log_arrival, log_process, log_measurement, log_prior=0.0, **kw):
@@ -200,7 +219,9 @@ class MHEState(NamedTuple):
     """What a step carries: the last window's solution z (N+1, n) and its data, the number of
     MHE samples consumed ``count`` (), the full-information prior mean x_bar0 (n,), and the
     arrival EKF's mean x_a (n,) and covariance P (n, n) at the window's first node (used by
-    arrival "ekf"; else left at x0_hat, prior_weight^-1)."""
+    arrival "ekf"; else left at x0_hat, prior_weight^-1), and the model at z's nodes
+    (``NodeModel``, the Gauss-Newton solver's last evaluation: the next window's first
+    linearization reuses it, ``warm_nodes``; None for the L-BFGS solvers)."""
 
     z: Array
     window: WindowData
@@ -208,6 +229,7 @@ class MHEState(NamedTuple):
     x_bar0: Array
     x_a: Array
     P: Array
+    nodes: NodeModel | None = None
 
 
 class MHEDiagnostics(NamedTuple):
@@ -222,24 +244,26 @@ class MHEDiagnostics(NamedTuple):
     solved: Array
 
 
-def discretise(system: ControlAffineSystem, dt: float, scheme: str):
-    """The model F(x, u) -> x at step dt: "rk4" or "euler" (input held over the step)."""
-    f = system.vector_field
-    if scheme == "euler":
-        def step(x, u):
-            return x + dt * f(x, u)
-    else:
-        def step(x, u):
-            k1 = f(x, u)
-            k2 = f(x + 0.5 * dt * k1, u)
-            k3 = f(x + 0.5 * dt * k2, u)
-            k4 = f(x + dt * k3, u)
-            return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return step
+def discretise(system, dt: float, scheme: str = "euler", substeps: int = 1):
+    """The model F(x, u) -> x over one step dt (the input held over the step): a discrete-time
+    model's own map (dt is then its sample time), a continuous one's x' = f(x, u) propagated by
+    ``integrate.transition`` with the scheme ``scheme`` ("euler", "rk4", ...) and ``substeps``
+    steps."""
+    f = dynamics_of(system)
+    if is_discrete(system):
+        return f
+    return transition(f, dt, tableau_for(scheme, "discretisation"), substeps)
 
 
-def _model(system: ControlAffineSystem, config: MHEConfig) -> Model:
-    return Model(discretise(system, config.mhe_dt, config.discretisation), np.asarray(system.C))
+def mhe_model(system, config: MHEConfig) -> Model:
+    """The window's ``Model`` of ``system`` (any model of ``systems.model``'s protocol): F at
+    mhe_dt; a linear output y = C x with a concrete C as the constant C (the fast path), any
+    other output as its function h(x, u)."""
+    F = discretise(system, config.mhe_dt, config.discretisation, config.substeps)
+    h, C = output_function(system)
+    if C is not None and _is_concrete(C):
+        return Model(F, np.asarray(C))
+    return Model(F, None, h)
 
 
 def _spec(config: MHEConfig) -> SolverSpec:
@@ -247,16 +271,45 @@ def _spec(config: MHEConfig) -> SolverSpec:
                       config.step_tol)
 
 
-def check_config(config: MHEConfig, system: ControlAffineSystem) -> MHEConfig:
-    """Check the weights' sizes against the system (n states, p outputs)."""
+def check_system(system) -> None:
+    """Raise unless ``system`` is a model of the protocol MHE reads (``systems.model``):
+    ``time``, ``dynamics``, ``output`` and the sizes."""
+    needed = ("dynamics", "output", "n_states", "n_outputs", "n_inputs")
+    missing = [a for a in needed if not hasattr(system, a)]
+    if missing or getattr(system, "time", "continuous") not in ("continuous", "discrete"):
+        raise JaxobsError(
+            "system: expected a model of the systems.model protocol (a StateSpaceModel or a "
+            f"ControlAffineSystem), got {type(system).__name__}"
+            + (f" (no {', '.join(missing)})" if missing else ""))
+
+
+def check_config(config: MHEConfig, system) -> MHEConfig:
+    """Check the system against the protocol and the weights' sizes against it (n states,
+    p outputs); a discrete-time model takes neither a scheme nor substeps."""
     if not isinstance(config, MHEConfig):
         raise JaxobsError(f"config: expected an MHEConfig, got {type(config).__name__}")
+    check_system(system)
+    if is_discrete(system) and (config.discretisation, config.substeps) != ("euler", 1):
+        raise JaxobsError(
+            "discretisation, substeps: a discrete-time model's map is its transition; expected "
+            f"the defaults ('euler', 1), got ({config.discretisation!r}, {config.substeps})")
     n, p = system.n_states, system.n_outputs
     _check_weight("arrival_weight", config.arrival_weight, n)
     _check_weight("process_weight", config.process_weight, n)
     _check_weight("measurement_weight", config.measurement_weight, p)
     _check_weight("prior_weight", config.prior_weight, n)
     return config
+
+
+def check_sample_time(system, config: MHEConfig, meas_dt: float) -> int:
+    """k = mhe_dt / meas_dt (``samples_per_mhe_step``); a discrete-time model steps once per
+    sample, so it needs mhe_dt = meas_dt."""
+    k = samples_per_mhe_step(meas_dt, config.mhe_dt)
+    if is_discrete(system) and k != 1:
+        raise JaxobsError(
+            f"mhe_dt: a discrete-time model steps once per sample; expected mhe_dt = the "
+            f"sample time {meas_dt:g}, got {config.mhe_dt:g}")
+    return k
 
 
 def samples_per_mhe_step(meas_dt: float, mhe_dt: float) -> int:
@@ -293,11 +346,11 @@ def mhe_sample_indices(t, mhe_dt: float) -> np.ndarray:
 # the step on the MHE grid
 
 
-def mhe_init(config: MHEConfig, system: ControlAffineSystem, x0_hat) -> MHEState:
+def mhe_init(config: MHEConfig, system, x0_hat) -> MHEState:
     """The state before the first sample: z the model's free run from x0_hat (u = 0)."""
     n, p, s = system.n_states, system.n_outputs, system.n_inputs
     K = config.horizon + 1
-    F = _model(system, config).transition
+    F = mhe_model(system, config).transition
     x0_hat = jnp.asarray(x0_hat, dtype=jnp.float64)
 
     def roll(x, _):
@@ -314,34 +367,32 @@ def mhe_init(config: MHEConfig, system: ControlAffineSystem, x0_hat) -> MHEState
         mask=jnp.zeros(K),
     )
     P0 = jnp.linalg.inv(window.prior_weight)
-    return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0)
+    nodes = (model_at_nodes(mhe_model(system, config), z, window.u, seeds_last=False)
+             if config.solver == "gauss-newton" else None)
+    return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0, nodes)
 
 
-def _arrival_ekf(config: MHEConfig, system: ControlAffineSystem, state: MHEState):
-    """The arrival EKF's step over the leaving node: update with its measurement, predict."""
+def _arrival_ekf(config: MHEConfig, system, state: MHEState):
+    """The arrival EKF's step over the leaving node: update with its measurement (the model's
+    output, ``updates.measurement_update``: linear or extended), predict through F."""
     n, p = system.n_states, system.n_outputs
-    F = _model(system, config).transition
-    x, P = state.x_a, state.P
+    F = mhe_model(system, config).transition
     u0, y0 = state.window.u[0], state.window.y[0]
     Q = jnp.linalg.inv(_weight_matrix(config.process_weight, n))
     R = jnp.linalg.inv(_weight_matrix(config.measurement_weight, p))
-    H = jax.jacfwd(system.output)(x)
-    S = H @ P @ H.T + R
-    K = jnp.linalg.solve(S, H @ P).T
-    x = x + K @ (y0 - system.output(x))
-    P = P - K @ S @ K.T
+    x, P = measurement_update(system, R)(state.x_a, state.P, y0, u0)[:2]
     A = jax.jacfwd(F)(x, u0)
     x = F(x, u0)
     P = A @ P @ A.T + Q
     return x, 0.5 * (P + P.T)
 
 
-def next_window(config: MHEConfig, system: ControlAffineSystem, state: MHEState, y_k, u_k):
+def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
     """The next sample's window (WindowData), warm start z (N+1, n), arrival EKF (x_a, P)."""
     n, p = system.n_states, system.n_outputs
     N = config.horizon
     K = N + 1
-    F = _model(system, config).transition
+    F = mhe_model(system, config).transition
     k = state.count
     old = state.window
     full = k <= N
@@ -380,17 +431,47 @@ def next_window(config: MHEConfig, system: ControlAffineSystem, state: MHEState,
     return window, pick(state.z, z_mw), (x_a, P)
 
 
-def mhe_step(config: MHEConfig, system: ControlAffineSystem, state: MHEState, y_k, u_k):
+def warm_nodes(model: Model, state: MHEState, z0, window: WindowData) -> NodeModel:
+    """The model at the warm start z0's nodes from the previous window's (``state.nodes``, at
+    ``state.z``): shifted by one node in a moving window, as it was in the full-information
+    phase; F and dF/dx evaluated afresh at the one interval whose node or input is new (the
+    last, or the new sample's slot) and h, dh/dx at the one new node. The same values as
+    ``model_at_nodes(model, z0, window.u)``, at the cost of one node instead of K."""
+    old, K = state.nodes, z0.shape[0]
+    full = state.count <= K - 1
+    slot = jnp.minimum(state.count, K - 1)
+
+    def shift(a):
+        return None if a is None else jnp.where(full, a, jnp.roll(a, -1, axis=0))
+
+    base = jax.tree.map(shift, old)
+    z0, u = jax.lax.stop_gradient(z0), jax.lax.stop_gradient(window.u)
+
+    def fresh(fn, j):
+        return jax.tree.map(lambda a: a[0], point_nodes(fn, z0[j][None], u[j][None], True))
+
+    jt = jnp.where(full, jnp.minimum(slot, K - 2), K - 2)
+    f, A = fresh(model.transition, jt)
+    nodes = NodeModel(base.fz.at[jt].set(f), base.A.at[jt].set(A), base.hz, base.H)
+    if is_linear_output(model):
+        return nodes
+    h, H = fresh(model.output, slot)  # the new node: the slot, or the last (K - 1)
+    return nodes._replace(hz=base.hz.at[slot].set(h), H=base.H.at[slot].set(H))
+
+
+def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k):
     """Consume the MHE sample (y_k (p,), u_k (s,)): (new state, x_hat (n,), SolveInfo)."""
     window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k)
-    z, info = solve_window(_model(system, config), _spec(config), z0, window)
+    model = mhe_model(system, config)
+    nodes0 = None if state.nodes is None else warm_nodes(model, state, z0, window)
+    z, info, nodes = solve_window_warm(model, _spec(config), z0, window, nodes0)
     x_hat = z[jnp.minimum(state.count, config.horizon)]
-    return MHEState(z, window, state.count + 1, state.x_bar0, x_a, P), x_hat, info
+    return MHEState(z, window, state.count + 1, state.x_bar0, x_a, P, nodes), x_hat, info
 
 
-def window_objective(config: MHEConfig, system: ControlAffineSystem, z, window: WindowData):
+def window_objective(config: MHEConfig, system, z, window: WindowData):
     """The window cost V(z) for z (N+1, n) (what the solver minimises)."""
-    return window_cost(_model(system, config), z, window)
+    return window_cost(mhe_model(system, config), z, window)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -404,7 +485,7 @@ class _EstState(NamedTuple):
     u_prev: Array
 
 
-def make_mhe(system: ControlAffineSystem, config: MHEConfig, meas_dt: float) -> Estimator:
+def make_mhe(system, config: MHEConfig, meas_dt: float) -> Estimator:
     """The MHE as an ``Estimator`` on the measurement grid (sample time meas_dt).
 
     Every k-th step (k = mhe_dt / meas_dt) solves a window; between MHE samples the estimate
@@ -412,8 +493,8 @@ def make_mhe(system: ControlAffineSystem, config: MHEConfig, meas_dt: float) -> 
     Diagnostics: ``MHEDiagnostics`` per measurement sample.
     """
     check_config(config, system)
-    kk = samples_per_mhe_step(meas_dt, config.mhe_dt)
-    F_meas = discretise(system, float(meas_dt), config.discretisation)
+    kk = check_sample_time(system, config, meas_dt)
+    F_meas = discretise(system, float(meas_dt), config.discretisation, config.substeps)
     nan = jnp.asarray(jnp.nan)
 
     def init(x0_hat):
@@ -494,7 +575,7 @@ def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0):
 
 def run_mhe_batched(
     config: MHEConfig,
-    system: ControlAffineSystem,
+    system,
     y,
     t,
     u=None,
@@ -515,6 +596,7 @@ def run_mhe_batched(
     t = np.asarray(t, dtype=float)
     if t.shape != (jnp.shape(y)[1],):
         raise JaxobsError(f"t: expected shape ({jnp.shape(y)[1]},) to match y, got {t.shape}")
+    check_sample_time(system, config, _meas_dt(t))
     idx = mhe_sample_indices(t, config.mhe_dt)
     S = jnp.shape(y)[0]
     if u is None:
@@ -536,14 +618,17 @@ def noise_model_config(scenario, mhe_dt: float, **kw) -> MHEConfig:
 
     Ww = Q^-1 with Q the process noise accumulated over one MHE interval (k = mhe_dt / dt
     simulation steps: k dt^2 E Sigma E^T under the paper convention, k dt E Sigma E^T for the
-    SDE), Wv = (D Sigma D^T)^-1, prior l0 = I (P0 = I) and arrival "ekf". ``kw`` overrides any
-    MHEConfig field. Raises if Q or R is singular (e.g. the shared-noise maps).
+    SDE, E Sigma E^T per step of a discrete-time model), Wv = (D Sigma D^T)^-1, prior
+    l0 = I (P0 = I) and arrival "ekf". ``kw`` overrides any MHEConfig field. Raises if Q or R
+    is singular (e.g. the shared-noise maps).
     """
     k = samples_per_mhe_step(scenario.dt, mhe_dt)
     sys_ = scenario.system
     cov = np.asarray(scenario.noise_cov)
     E, D = np.asarray(sys_.E), np.asarray(sys_.D)
-    if scenario.noise == "paper":
+    if scenario.noise == "paper" and is_discrete(sys_):  # x_{k+1} = F + E w_k (k = 1)
+        Q = k * E @ cov @ E.T
+    elif scenario.noise == "paper":
         Q = k * scenario.dt**2 * E @ cov @ E.T
     elif scenario.noise == "sde":
         Q = k * scenario.dt * E @ cov @ E.T

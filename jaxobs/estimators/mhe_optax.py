@@ -31,13 +31,16 @@ from jaxtyping import Array
 
 from jaxobs.estimators._mhe_solvers import (
     Model,
+    NodeModel,
     WindowData,
+    assemble,
     attach_implicit,
     block_cholesky_matvec,
     block_cholesky_solve_t,
     block_tridiag_cholesky,
     block_tridiag_solve,
     linearize,
+    model_at_nodes,
     window_cost,
 )
 
@@ -116,21 +119,26 @@ def gauss_newton(spec: SolverSpec) -> optax.GradientTransformationExtraArgs:
 
 class Evaluation(NamedTuple):
     """The loop's view of a point x (the optimizer's variables): value J, grad (d J / d x),
-    z (K, n) the window states at x, grad_z (d J / d z), and the update's extra arguments."""
+    z (K, n) the window states at x, grad_z (d J / d z), the update's extra arguments, and
+    the model at z's nodes where the solver evaluated it (``NodeModel``, Gauss-Newton; else
+    None)."""
 
     value: Array
     grad: Array
     z: Array
     grad_z: Array
     extra: dict
+    nodes: NodeModel | None = None
 
 
 def minimize(opt: optax.GradientTransformationExtraArgs, evaluate: Callable, value_fn: Callable,
-             x0, spec: SolverSpec):
-    """Run ``opt`` from x0 in one ``lax.while_loop``: (z* (K, n), SolveInfo).
+             x0, spec: SolverSpec, ev0: Evaluation | None = None):
+    """Run ``opt`` from x0 in one ``lax.while_loop``: (the last ``Evaluation``, SolveInfo);
+    its ``z`` (K, n) is the solution.
 
     ``evaluate(x, opt_state)`` gives the ``Evaluation`` at x (``opt_state`` lets L-BFGS reuse its
-    line search's value and gradient); ``value_fn(x, **extra)`` is the line search's objective.
+    line search's value and gradient); ``value_fn(x, **extra)`` is the line search's objective;
+    ``ev0`` the evaluation at x0 when the caller has it (else ``evaluate(x0)``).
     Stopping test: module docstring.
     """
 
@@ -142,7 +150,7 @@ def minimize(opt: optax.GradientTransformationExtraArgs, evaluate: Callable, val
         return gnorm, grad_ok | (step_ok & jnp.isfinite(ev.value))
 
     st0 = opt.init(x0)
-    ev0 = evaluate(x0, st0)
+    ev0 = evaluate(x0, st0) if ev0 is None else ev0
     _, done0 = test(ev0, ev0.z + jnp.inf)
 
     def cond(s):
@@ -161,22 +169,32 @@ def minimize(opt: optax.GradientTransformationExtraArgs, evaluate: Callable, val
     init = (x0, ev0, st0, jnp.asarray(0, jnp.int32), done0)
     _, ev, _, it, done = jax.lax.while_loop(cond, body, init)
     gnorm = jnp.max(jnp.abs(ev.grad_z))
-    return ev.z, SolveInfo(it, ev.value, gnorm, done)
+    return ev, SolveInfo(it, ev.value, gnorm, done)
 
 
-def _solve_gauss_newton(model: Model, spec: SolverSpec, z0, d: WindowData):
+def _solve_gauss_newton(model: Model, spec: SolverSpec, z0, d: WindowData,
+                        nodes0: NodeModel | None = None):
+    """The Gauss-Newton chain from z0; ``nodes0`` the model at z0's nodes if known (the
+    previous window's, shifted: then the first linearization costs no model evaluation, and
+    the one ``model_at_nodes`` is that of the loop's body)."""
+
     def value_fn(z, window: WindowProblem):
         return window_cost(model, z, window.data)
 
-    def evaluate(z, _state):
-        lin = linearize(model, z, d)
+    def evaluation(z, nodes):
+        lin = assemble(model, z, d, nodes)
         g = 2.0 * lin.grad
-        return Evaluation(lin.cost, g, z, g, {"window": WindowProblem(d, lin.diag, lin.off)})
+        return Evaluation(lin.cost, g, z, g, {"window": WindowProblem(d, lin.diag, lin.off)},
+                          nodes)
 
-    return minimize(gauss_newton(spec), evaluate, value_fn, z0, spec)
+    def evaluate(z, _state):
+        return evaluation(z, model_at_nodes(model, z, d.u))
+
+    ev0 = None if nodes0 is None else evaluation(z0, nodes0)
+    return minimize(gauss_newton(spec), evaluate, value_fn, z0, spec, ev0)
 
 
-def _solve_lbfgs(model: Model, spec: SolverSpec, z0, d: WindowData):
+def _solve_lbfgs(model: Model, spec: SolverSpec, z0, d: WindowData, nodes0=None):
     """optax.lbfgs in w, z = z0 + L^-T w (L L^T the Gauss-Newton Hessian of J at z0)."""
     lin0 = linearize(model, z0, d)
     factor = block_tridiag_cholesky(2.0 * lin0.diag, 2.0 * lin0.off)
@@ -196,7 +214,7 @@ def _solve_lbfgs(model: Model, spec: SolverSpec, z0, d: WindowData):
     return minimize(optax.lbfgs(), evaluate, value_fn, jnp.zeros_like(z0), spec)
 
 
-def _solve_lbfgs_plain(model: Model, spec: SolverSpec, z0, d: WindowData):
+def _solve_lbfgs_plain(model: Model, spec: SolverSpec, z0, d: WindowData, nodes0=None):
     """optax.lbfgs (zoom line search) on J(z), no preconditioning."""
 
     def value_fn(z):
@@ -221,9 +239,19 @@ def solve_window(model: Model, spec: SolverSpec, z0, d: WindowData):
     z* is differentiable w.r.t. every leaf of ``d`` (implicit function theorem, whatever the
     solver); the warm start carries no derivative (the optimum does not depend on it).
     """
+    z, info, _ = solve_window_warm(model, spec, z0, d)
+    return z, info
+
+
+def solve_window_warm(model: Model, spec: SolverSpec, z0, d: WindowData,
+                      nodes0: NodeModel | None = None):
+    """``solve_window`` given also the model at z0's nodes (``nodes0``, or None), returning
+    also the model at z*'s nodes (``NodeModel``; None for the L-BFGS solvers, which do not
+    evaluate it): (z*, SolveInfo, nodes*). Neither carries a derivative."""
     solver = SOLVERS[spec.name]
-    z, info = solver(model, spec, jax.lax.stop_gradient(z0), jax.lax.stop_gradient(d))
-    return attach_implicit(model, z, d), info
+    stop = jax.lax.stop_gradient
+    ev, info = solver(model, spec, stop(z0), stop(d), None if nodes0 is None else stop(nodes0))
+    return attach_implicit(model, ev.z, d), info, ev.nodes
 
 
 __all__ = [
@@ -237,4 +265,5 @@ __all__ = [
     "minimize",
     "scale_by_block_gauss_newton",
     "solve_window",
+    "solve_window_warm",
 ]

@@ -710,7 +710,7 @@ def check_mhe_horizon(horizon: int, mhe_dt: float, dt: float, t_final: float, *,
 
 
 def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK,
-                 mhe_dt: float = 0.05, horizon: int | None = None,
+                 mhe_dt: float | None = None, horizon: int | None = None,
                  weighting: str | None = None, x0_hat=None, P0=None, **options):
     from jaxobs.estimators.mhe import (
         convergence_statistics,
@@ -718,6 +718,10 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
         run_mhe_batched,
         solver_summary,
     )
+    from jaxobs.systems.model import is_discrete
+
+    if mhe_dt is None:  # a discrete-time model steps once per sample
+        mhe_dt = scenario.dt if is_discrete(scenario.system) else 0.05
 
     if P0 is not None:  # the full-information prior's weight is the inverse covariance
         options["prior_weight"] = np.linalg.inv(np.asarray(P0, dtype=float))

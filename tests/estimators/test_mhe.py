@@ -124,18 +124,17 @@ def test_every_window_optimum_matches_scipy(short_truth, solver, weighting):
 
 
 def test_estimator_shape_matches_batched_runner():
-    """make_mhe on the measurement grid == run_mhe_batched on the MHE grid at MHE samples."""
+    """make_mhe on the measurement grid (one seed, ``base.run``) == run_mhe_batched on the MHE
+    grid at MHE samples (that seed of three, vmapped)."""
     sc = paper_scenario(dt=0.01, t_final=1.0)
     tr = simulate(sc, 3)
     cfg = MHEConfig(mhe_dt=0.05, horizon=4)
     est = make_mhe(sc.system, cfg, sc.dt)
-    many = base.run_batched(est, tr.y, tr.t, tr.u)
-    one = jax.tree.map(lambda a: a[1], many)
+    one = base.run(est, tr.y[1], tr.t, tr.u)
     fast = run_mhe_batched(cfg, sc.system, tr.y, tr.t, tr.u)
     idx = mhe_sample_indices(tr.t, cfg.mhe_dt)
     assert idx.tolist() == list(range(0, 101, 5))
     np.testing.assert_allclose(one.x_hat[idx], fast.x_hat[1], atol=1e-10)
-    np.testing.assert_allclose(many.x_hat[:, idx], fast.x_hat, atol=1e-10)
     solved = np.asarray(one.diagnostics.solved)
     assert solved.sum() == idx.size and solved[idx].all()
     assert np.isnan(np.asarray(one.diagnostics.cost)[~solved]).all()
@@ -163,17 +162,28 @@ def test_convergence_statistics_count_unconverged_steps():
 
 @pytest.mark.parametrize("arrival", ["fixed", "ekf"])
 def test_gradient_wrt_log_weights_matches_finite_differences(arrival):
-    """d(loss of a whole MHE run)/d(log-weights) by the implicit derivative == central FD."""
+    """d(loss of a whole MHE run)/d(log-weights) by the implicit derivative == central FD.
+
+    The run is one seed's scan of ``mhe_step`` (what ``run_mhe_batched`` runs per seed, without
+    the vmap over seeds: the batched path equals it, test_estimator_shape_matches_batched_runner
+    and test_mhe_models), jitted once with the weights as arguments: the 8 FD runs reuse one
+    compilation, and the derivative compiles without the seeds-last batching."""
     sc = paper_scenario(dt=0.01, t_final=0.6)
     tr = simulate(sc, 1)
     idx = mhe_sample_indices(tr.t, 0.05)
-    x_true = tr.x[:, idx]
+    x_true, y, u = tr.x[0, idx], tr.y[0, idx], tr.u[idx]
 
+    @jax.jit
     def loss(logw):
         cfg = MHEConfig.from_log_weights(logw[0], logw[1], logw[2], logw[3], mhe_dt=0.05,
                                          horizon=3, tol=1e-12, max_iters=50, arrival=arrival)
-        res = run_mhe_batched(cfg, sc.system, tr.y, tr.t, tr.u)
-        return jnp.sum((res.x_hat - x_true) ** 2)
+
+        def body(st, inp):
+            st, x_hat, _ = mhe_step(cfg, sc.system, st, *inp)
+            return st, x_hat
+
+        x_hat = jax.lax.scan(body, mhe_init(cfg, sc.system, jnp.zeros(4)), (y, u))[1]
+        return jnp.sum((x_hat - x_true) ** 2)
 
     logw = jnp.log(jnp.array([100.0, 200.0, 1.0, 1.0]))
     g = jax.grad(loss)(logw)
