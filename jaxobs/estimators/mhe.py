@@ -8,6 +8,14 @@ omega_i = chi_{i+1} - F(chi_i, u_i) with F the model discretised at ``mhe_dt``) 
 
 The estimate of x(t_k) is the window's last node (the filtering form: y_k is used).
 
+Models: any of ``systems.model``'s protocol (a ``StateSpaceModel`` or a ``ControlAffineSystem``).
+F is a discrete-time model's own map (then mhe_dt is its sample time) or a continuous model
+propagated over mhe_dt by ``integrate.transition`` (``discretisation``, ``substeps``); h is the
+model's output h(x, u) (u_i at node i): a linear output with a constant C keeps the fast path
+(C's zeros skipped in the Gauss-Newton blocks), any other h enters with its Jacobian at each
+node (and, in the implicit gradient, its curvature); the arrival EKF updates through h
+(``updates.measurement_update``).
+
 - k <= N: full information from t = 0 with prior x_bar = x0_hat and weight ``prior_weight``
   (the paper's l0 = I); the window's unused trailing nodes carry no measurement.
 - k > N: the arrival prior is propagated from the previous window's solution as the paper says,
