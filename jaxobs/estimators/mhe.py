@@ -444,7 +444,10 @@ def warm_nodes(model: Model, state: MHEState, z0, window: WindowData) -> NodeMod
     ``state.z``): shifted by one node in a moving window, as it was in the full-information
     phase; F and dF/dx evaluated afresh at the one interval whose node or input is new (the
     last, or the new sample's slot) and h, dh/dx at the one new node. The same values as
-    ``model_at_nodes(model, z0, window.u)``, at the cost of one node instead of K."""
+    ``model_at_nodes(model, z0, window.u)`` (up to the last ulps of sin and cos), at the cost
+    of one node instead of K; that node by the plain evaluation (not seeds-last: at
+    dt = 0.001, 100 seeds x 15 s, one run each at load 4-5, the seeds-last node took 2.5 s
+    more CPU time to run and 1.3 s more to compile)."""
     old, K = state.nodes, z0.shape[0]
     full = state.count <= K - 1
     slot = jnp.minimum(state.count, K - 1)
@@ -456,7 +459,7 @@ def warm_nodes(model: Model, state: MHEState, z0, window: WindowData) -> NodeMod
     z0, u = jax.lax.stop_gradient(z0), jax.lax.stop_gradient(window.u)
 
     def fresh(fn, j):
-        return jax.tree.map(lambda a: a[0], point_nodes(fn, z0[j][None], u[j][None], True))
+        return jax.tree.map(lambda a: a[0], point_nodes(fn, z0[j][None], u[j][None], True, False))
 
     jt = jnp.where(full, jnp.minimum(slot, K - 2), K - 2)
     f, A = fresh(model.transition, jt)
