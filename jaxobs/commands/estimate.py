@@ -54,7 +54,8 @@ def add_arguments(p):
     p.add_argument("--solver", default=None,
                    help="diffrax solver of nlpv / ekf-cd between samples (default tsit5)")
     p.add_argument("--mhe-dt", type=float, default=None,
-                   help="mhe: its sample time, a whole multiple of the data's (default 0.05)")
+                   help="mhe: its sample time, a whole multiple of the data's (default 0.05; "
+                        "the data's for a discrete-time model)")
     p.add_argument("--horizon", type=int, default=None, help="mhe: horizon N (default 10)")
     p.add_argument("--out", required=True, metavar="FILE",
                    help="estimates: .csv (t and the state names) or .npz (t, x_hat, state_names)")
@@ -92,9 +93,10 @@ def estimate_scenario(spec: str | None, dt: float, t_final: float, variance: flo
     return user_scenario(load_factory(spec), dt=dt, t_final=t_final, variance=variance)
 
 
-def estimator_options(args, n: int, dt: float) -> dict:
+def estimator_options(args, n: int, dt: float, discrete: bool = False) -> dict:
     """The estimator's options from --x0-hat, --P0, --solver, --mhe-dt, --horizon (n states,
-    the data's sample time dt), each checked against the estimator it applies to."""
+    the data's sample time dt; --mhe-dt defaults to dt for a discrete-time model, else 0.05),
+    each checked against the estimator it applies to."""
     from jaxobs.commands.montecarlo import initial_state_options
 
     options = initial_state_options(args, n)
@@ -103,7 +105,8 @@ def estimator_options(args, n: int, dt: float) -> dict:
             raise JaxobsError(f"--solver: applies to nlpv and ekf-cd, not {args.estimator}")
         options["solver"] = args.solver
     if args.estimator == "mhe":
-        options["mhe_dt"] = 0.05 if args.mhe_dt is None else args.mhe_dt
+        default = dt if discrete else 0.05
+        options["mhe_dt"] = default if args.mhe_dt is None else args.mhe_dt
         ratio = options["mhe_dt"] / dt
         if not options["mhe_dt"] > 0 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
             raise JaxobsError(f"--mhe-dt: expected a whole multiple of the data's sample time "
@@ -121,6 +124,7 @@ def run(args) -> int:
     from jaxobs.data import read_measurements, uniform_step, write_estimates
     from jaxobs.design.io import load_design
     from jaxobs.study.montecarlo import default_design, run_estimator_on_truth
+    from jaxobs.systems.model import is_discrete
 
     out = check_writable(args.out)
     if out.suffix.lower() not in (".csv", ".npz"):
@@ -150,7 +154,7 @@ def run(args) -> int:
         raise JaxobsError(f"--data {args.data!r}: output {data.output_names[j]!r} is missing at "
                           f"t = {data.t[k]:g}; --estimator {args.estimator} cannot skip missing "
                           "samples (ekf, ekf-cd, ukf, iekf can)")
-    options = estimator_options(args, system.n_states, dt)
+    options = estimator_options(args, system.n_states, dt, is_discrete(system))
     design = None
     if args.estimator == "nlpv":
         design = (load_design(args.design) if args.design is not None

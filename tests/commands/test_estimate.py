@@ -224,3 +224,42 @@ def test_estimate_refuses_unusable_gaps(user_module, tmp_path, capsys, text, fla
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert re.search(message, err) and len(err.strip().splitlines()) == 1
+
+
+DISCRETE_PENDULUM = '''
+import jax.numpy as jnp
+from jaxobs.systems.model import StateSpaceModel
+
+
+def model():
+    return StateSpaceModel(
+        lambda x, u: jnp.array([x[0] + 0.05 * x[1], x[1] - 0.05 * 9.8 * jnp.sin(x[0])]),
+        n_states=2, measurement=lambda x, u: jnp.sin(x[:1]), time="discrete",
+        state_names=("angle", "rate"))
+'''
+
+
+def test_estimate_runs_mhe_on_a_discrete_model(tmp_path, monkeypatch):
+    """MHE on a discrete-time map with y = sin(angle): --mhe-dt defaults to the data's step."""
+    import sys
+
+    name = "jaxobs_test_discrete_pendulum"
+    (tmp_path / f"{name}.py").write_text(DISCRETE_PENDULUM)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    x, xs = np.array([0.5, 0.0]), []
+    for _ in range(21):
+        xs.append(x)
+        x = np.array([x[0] + 0.05 * x[1], x[1] - 0.05 * 9.8 * np.sin(x[0])])
+    angle = np.array(xs)[:, 0]
+    y = np.sin(angle) + 0.01 * np.random.default_rng(1).normal(size=21)
+    t = np.arange(21) * 0.02  # one map step per sample, whatever the clock says
+    (tmp_path / "y.csv").write_text("t,s\n" + "".join(f"{a!r},{b!r}\n" for a, b in
+                                                      zip(t.tolist(), y.tolist(), strict=True)))
+    argv = ["estimate", "--system", f"{name}:model", "--data", "y.csv", "--estimator", "mhe",
+            "--x0-hat", "0.5,0", "--horizon", "5", "--out", "x.csv"]
+    assert main(argv) == 0
+    rows = (tmp_path / "x.csv").read_text().splitlines()
+    assert rows[0] == "t,angle,rate" and len(rows) == 22
+    got = np.array([float(r.split(",")[1]) for r in rows[1:]])
+    assert np.max(np.abs(got - angle)) < 0.05
