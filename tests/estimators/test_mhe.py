@@ -91,10 +91,14 @@ def test_every_window_optimum_matches_scipy(short_truth, solver, weighting):
     states to 1e-8, cost to 1e-12 (relative), our gradient no larger than at scipy's solution,
     with the paper's weights and the noise-model weights (process weight 2e5, measurement 10,
     EKF arrival). tol 1e-10: at the default 1e-6 the states agree to about 1e-6 (the
-    Gauss-Newton rate is linear on these residuals), the costs to 1e-12."""
+    Gauss-Newton rate is linear on these residuals), the costs to 1e-12. L-BFGS runs with
+    step_tol 0 (to the gradient test alone): its steps on the noise-model weights fall below the
+    default 1e-12 |z| while |grad J| is still 8e-9 (window 4, since the arm's parameters became
+    array leaves and the drift's rounding changed), above the 1e-9 J asked of it here."""
     sc, tr = short_truth
-    cfg = (MHEConfig(mhe_dt=0.05, solver=solver, tol=1e-10) if weighting == "paper"
-           else noise_model_config(sc, 0.05, solver=solver, tol=1e-10))
+    stop = dict(solver=solver, tol=1e-10, step_tol=0.0 if solver == "lbfgs" else 1e-12)
+    cfg = (MHEConfig(mhe_dt=0.05, **stop) if weighting == "paper"
+           else noise_model_config(sc, 0.05, **stop))
     idx = mhe_sample_indices(tr.t, cfg.mhe_dt)[:16]  # windows 0..10 grow, 11.. move
     windows, z_warm, z_opt, x_hat, info = _window_sequence(cfg, sc.system, tr.y[0, idx],
                                                            tr.u[idx])
