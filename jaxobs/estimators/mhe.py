@@ -243,13 +243,18 @@ class MHEState(NamedTuple):
 class MHEDiagnostics(NamedTuple):
     """Per step: iterations (int), cost V at the solution, |grad V|_inf, converged (bool),
     solved (bool; False on measurement samples between MHE samples, where the others are
-    0 / NaN / NaN / False)."""
+    0 / NaN / NaN / False); on request (``make_mhe(..., outputs=("window",))``) ``window``
+    (N+1, n): the last solved window's trajectory z, the smoothed estimates of the last N+1
+    MHE samples given the measurements so far (oldest first; while fewer than N+1 samples
+    have come, rows 0..k are the k+1 samples so far and the rest their model prediction);
+    None otherwise."""
 
     iterations: Array
     cost: Array
     grad_norm: Array
     converged: Array
     solved: Array
+    window: Array | None = None
 
 
 def discretise(system, dt: float, scheme: str = "euler", substeps: int = 1):
@@ -496,14 +501,20 @@ class _EstState(NamedTuple):
     u_prev: Array
 
 
-def make_mhe(system, config: MHEConfig, meas_dt: float) -> Estimator:
+def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator:
     """The MHE as an ``Estimator`` on the measurement grid (sample time meas_dt).
 
     Every k-th step (k = mhe_dt / meas_dt) solves a window; between MHE samples the estimate
     is the model's prediction (the same discretisation at meas_dt) from the last one.
-    Diagnostics: ``MHEDiagnostics`` per measurement sample.
+    Diagnostics: ``MHEDiagnostics`` per measurement sample; ``outputs=("window",)`` adds each
+    step's window trajectory (N+1, n) (the smoothed estimates; N+1 n floats per step, so off
+    by default).
     """
     check_config(config, system)
+    outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs)
+    if set(outputs) - {"window"}:
+        raise JaxobsError(f"outputs: expected a subset of ('window',), got {outputs!r}")
+    keep_window = "window" in outputs
     kk = check_sample_time(system, config, meas_dt)
     F_meas = discretise(system, float(meas_dt), config.discretisation, config.substeps)
     nan = jnp.asarray(jnp.nan)
@@ -516,12 +527,14 @@ def make_mhe(system, config: MHEConfig, meas_dt: float) -> Estimator:
     def solve(st: _EstState, obs: Observation):
         mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u)
         return mhe, x_hat, MHEDiagnostics(info.iterations, info.cost, info.grad_norm,
-                                          info.converged, jnp.asarray(True))
+                                          info.converged, jnp.asarray(True),
+                                          mhe.z if keep_window else None)
 
     def predict(st: _EstState, obs: Observation):
         x_hat = F_meas(st.x_hat, st.u_prev)
         return st.mhe, x_hat, MHEDiagnostics(jnp.asarray(0, jnp.int32), nan, nan,
-                                             jnp.asarray(False), jnp.asarray(False))
+                                             jnp.asarray(False), jnp.asarray(False),
+                                             st.mhe.z if keep_window else None)
 
     def step(st: _EstState, obs: Observation):
         mhe, x_hat, diag = jax.lax.cond(st.tick % kk == 0, solve, predict, st, obs)

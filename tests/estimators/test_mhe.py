@@ -133,12 +133,24 @@ def test_estimator_shape_matches_batched_runner():
     sc = paper_scenario(dt=0.01, t_final=1.0)
     tr = simulate(sc, 3)
     cfg = MHEConfig(mhe_dt=0.05, horizon=4)
-    est = make_mhe(sc.system, cfg, sc.dt)
+    est = make_mhe(sc.system, cfg, sc.dt, outputs=("window",))
     one = base.run(est, tr.y[1], tr.t, tr.u)
     fast = run_mhe_batched(cfg, sc.system, tr.y, tr.t, tr.u)
     idx = mhe_sample_indices(tr.t, cfg.mhe_dt)
     assert idx.tolist() == list(range(0, 101, 5))
     np.testing.assert_allclose(one.x_hat[idx], fast.x_hat[1], atol=1e-10)
+    # the window trajectory on request: (N+1, n) per step, its row min(k, N) the estimate of
+    # MHE sample k, its row 0 the smoothed estimate of sample k - N (once k >= N)
+    win = np.asarray(one.diagnostics.window)
+    assert win.shape == (101, 5, 4) and fast.diagnostics.window is None
+    k = np.arange(idx.size)
+    np.testing.assert_array_equal(win[idx, np.minimum(k, 4)], np.asarray(one.x_hat)[idx])
+    np.testing.assert_array_equal(win[idx[:-1] + 1], win[idx[:-1]])  # kept between samples
+    smoothed = np.linalg.norm(win[idx[4:], 0] - tr.x[1, idx[:-4]], axis=1)
+    filtered = np.linalg.norm(np.asarray(one.x_hat)[idx[:-4]] - tr.x[1, idx[:-4]], axis=1)
+    assert np.mean(smoothed) < np.mean(filtered)  # 1.21 against 1.30 (still converging)
+    with pytest.raises(JaxobsError, match=r"^outputs: expected a subset of \('window',\)"):
+        make_mhe(sc.system, cfg, sc.dt, outputs=("P",))
     solved = np.asarray(one.diagnostics.solved)
     assert solved.sum() == idx.size and solved[idx].all()
     assert np.isnan(np.asarray(one.diagnostics.cost)[~solved]).all()
