@@ -124,14 +124,20 @@ def error_summary(t, x, x_hat, windows=((0.0, 15.0), (5.0, 15.0))) -> dict:
     "diverged": count, "diverged_seeds": [...], "per_seed": {"0-15": (S, n) list}}.
     """
     t, x, x_hat = _check(t, x, x_hat)
-    bad = diverged_seeds(x, x_hat)
+    with np.errstate(invalid="ignore", over="ignore"):
+        errs = np.stack([l2_error(t, x, x_hat, w) for w in windows], axis=1)
+    return summary_of_errors(errs, diverged_seeds(x, x_hat), windows)
+
+
+def summary_of_errors(errors, diverged, windows) -> dict:
+    """``error_summary``'s dict from per-seed L2 errors (S, W, n) over the W ``windows`` and the
+    diverged flags (S,) (bool): the statistics leave the diverged seeds out."""
+    errors, bad = np.asarray(errors), np.asarray(diverged, dtype=bool)
     out: dict = {"windows": {}, "per_seed": {}}
-    for w in windows:
-        with np.errstate(invalid="ignore", over="ignore"):
-            errs = l2_error(t, x, x_hat, w)
-        label = window_label(w)
-        out["windows"][label] = seed_statistics(errs, bad).to_json()
-        out["per_seed"][label] = errs
+    for i, w in enumerate(windows):
+        e = np.ascontiguousarray(errors[:, i])
+        out["windows"][window_label(w)] = seed_statistics(e, bad).to_json()
+        out["per_seed"][window_label(w)] = e
     out["diverged"] = int(bad.sum())
     out["diverged_seeds"] = np.flatnonzero(bad).tolist()
     return out

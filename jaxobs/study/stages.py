@@ -374,7 +374,7 @@ def gathered_summary(t, x, t_hat, parts: list, chunk_ids, chunk: int, n_chunks: 
     n) on the grid t, estimates on t_hat). Each chunk's per-seed errors are computed here and
     gathered from every process (``parallel.gather_chunks``); so is x_hat (M, n) of seed ``s0``.
     Returns (the summary dict, that x_hat)."""
-    from jaxobs.metrics import diverged_seeds, l2_error, seed_statistics, window_label
+    from jaxobs.metrics import diverged_seeds, l2_error, summary_of_errors
     from jaxobs.parallel import gather_chunks
 
     idx = np.searchsorted(np.asarray(t), np.asarray(t_hat) - 1e-12)
@@ -390,14 +390,7 @@ def gathered_summary(t, x, t_hat, parts: list, chunk_ids, chunk: int, n_chunks: 
     errs = gather_chunks(errs, n_chunks, (len(windows), n))
     bad = gather_chunks(bad, n_chunks, dtype=bool)
     x_hat0 = gather_chunks(own, n_chunks, (len(t_hat), n))[0]
-    out: dict = {"windows": {}, "per_seed": {}}
-    for i, w in enumerate(windows):
-        e = np.ascontiguousarray(errs[:, i])
-        out["windows"][window_label(w)] = seed_statistics(e, bad).to_json()
-        out["per_seed"][window_label(w)] = e
-    out["diverged"] = int(bad.sum())
-    out["diverged_seeds"] = np.flatnonzero(bad).tolist()
-    return out, x_hat0
+    return summary_of_errors(errs, bad, windows), x_hat0
 
 
 # ----------------------------------------------------------------------------- figures
