@@ -42,18 +42,11 @@ def covariance_filter(name: str, system, config: E.EKFConfig):
 
 
 def inverse_quadratic(P, e):
-    """e^T P^-1 e for a symmetric positive definite P (n, n), e (n,): the Cholesky factor and
-    the forward substitution written out entry by entry (small n), so that the seeds-last
-    layout evaluates it entry by entry too."""
-    n = e.shape[0]
-    L = [[None] * n for _ in range(n)]
-    z = []
-    for i in range(n):
-        for j in range(i + 1):
-            s = P[i, j] - sum(L[i][k] * L[j][k] for k in range(j))
-            L[i][j] = jnp.sqrt(s) if i == j else s / L[j][j]
-        z.append((e[i] - sum(L[i][k] * z[k] for k in range(i))) / L[i][i])
-    return sum(zi * zi for zi in z)
+    """e^T P^-1 e for a symmetric positive definite P (n, n), e (n,): Cholesky and one
+    triangular solve (the seeds-last transformation evaluates both entry by entry)."""
+    L = jax.lax.linalg.cholesky(P, symmetrize_input=False)
+    z = jax.lax.linalg.triangular_solve(L, e[:, None], left_side=True, lower=True)[:, 0]
+    return z @ z
 
 
 class ScoredFilter(eqx.Module):
