@@ -20,9 +20,6 @@ import numpy as np
 
 from jaxobs._validation import JaxobsError
 
-#: the estimators that cannot skip a missing (NaN) sample
-NO_MISSING = ("mhe", "nlpv")
-
 
 def add_arguments(p):
     import argparse
@@ -123,7 +120,7 @@ def run(args) -> int:
     from jaxobs.commands._common import check_writable
     from jaxobs.data import read_measurements, uniform_step, write_estimates
     from jaxobs.design.io import load_design
-    from jaxobs.study.montecarlo import default_design, run_estimator_on_truth
+    from jaxobs.study.montecarlo import SKIPS_MISSING, default_design, run_estimator_on_truth
     from jaxobs.systems.model import is_discrete
 
     out = check_writable(args.out)
@@ -149,11 +146,11 @@ def run(args) -> int:
         raise JaxobsError(f"--out: a CSV holds one series, --data has {data.y.shape[0]} "
                           "(write .npz)")
     missing = np.isnan(data.y)
-    if missing.any() and args.estimator in NO_MISSING:
+    if missing.any() and args.estimator not in SKIPS_MISSING:
         k, j = (int(i) for i in np.argwhere(missing)[0][1:])
         raise JaxobsError(f"--data {args.data!r}: output {data.output_names[j]!r} is missing at "
                           f"t = {data.t[k]:g}; --estimator {args.estimator} cannot skip missing "
-                          "samples (ekf, ekf-cd, ukf, iekf can)")
+                          f"samples ({', '.join(SKIPS_MISSING)} can)")
     options = estimator_options(args, system.n_states, dt, is_discrete(system))
     design = None
     if args.estimator == "nlpv":

@@ -208,12 +208,16 @@ def _prepare_of(build: Callable):
     return prepare
 
 
+#: the built-in estimators that skip a missing (NaN) output sample's update
+SKIPS_MISSING = ("ekf", "ekf-cd", "ukf", "iekf")
+
+
 def refuse_missing(missing: bool, name: str) -> None:
     """The one-line refusal of y with NaN (missing samples) by an estimator that cannot skip
     them."""
     if missing:
-        raise JaxobsError(f"y: holds NaN (missing samples); {name} cannot skip them (ekf, "
-                          "ekf-cd, ukf, iekf can)")
+        raise JaxobsError(f"y: holds NaN (missing samples); {name} cannot skip them "
+                          f"({', '.join(SKIPS_MISSING)} can)")
 
 
 def _no_options(unused: dict, name: str) -> None:
