@@ -10,10 +10,13 @@ of the estimates over the baseline's steps.
 
     python benchmarks/ekf.py [--seeds 1000] [--steps 15000] [--baseline-steps 1500]
                              [--repeats 3] [--which ekf,ekf-cd,nlpv] [--solver tsit5]
+                             [--default-allocator]
 
 The baseline is timed on the first ``--baseline-steps`` steps (its cost per step is constant;
 the full 15000 would take minutes per repeat); the fast path on all ``--steps``, as one batch of
-``--seeds`` and as chunks of 256 seeds one after another (a cache-sized batch).
+``--seeds`` and as chunks of 256 seeds one after another (a cache-sized batch). Both sides run
+after ``jaxobs.memory.keep_freed_memory()`` (``--default-allocator``: without): a run's output
+then reuses the previous run's buffer, as the baseline's smaller one does anyway.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import jaxobs  # noqa: F401  (float64)
 from jaxobs.estimators import ekf as E
 from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import run_batched
+from jaxobs.memory import keep_freed_memory
 from jaxobs.simulate import paper_scenario, simulate
 
 
@@ -97,7 +101,21 @@ def size_arguments(doc: str) -> argparse.ArgumentParser:
     ap.add_argument("--steps", type=int, default=15000)
     ap.add_argument("--baseline-steps", type=int, default=1500)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--default-allocator", action="store_true",
+                    help="leave the C allocator as it is (default: jaxobs.memory."
+                         "keep_freed_memory, for both sides)")
     return ap
+
+
+def set_allocator(default: bool) -> str:
+    """``jaxobs.memory.keep_freed_memory()`` unless ``default``: the timed runs' outputs (64 MB
+    at 1000 seeds x 2001 steps) then reuse the previous run's freed buffer instead of a fresh
+    mmap faulted in page by page (a 16 MB output, the baselines', is recycled either way). The
+    line to print."""
+    if default:
+        return "allocator: default"
+    return ("allocator: freed buffers kept (keep_freed_memory)" if keep_freed_memory()
+            else "allocator: default (keep_freed_memory does not apply here)")
 
 
 def print_machine() -> None:
@@ -113,6 +131,7 @@ def main() -> None:
                     help="diffrax solver of ekf-cd and nlpv (default tsit5)")
     args = ap.parse_args()
     print_machine()
+    print(set_allocator(args.default_allocator))
     for name in args.which.split(","):
         bench(name.strip(), args.seeds, args.steps, min(args.baseline_steps, args.steps),
               args.repeats, args.solver)

@@ -3,6 +3,7 @@
     python benchmarks/run_all.py [--seeds 1000] [--steps 2000] [--peer-steps 500]
                                  [--peer-seeds 10] [--mhe-seeds 100] [--mhe-steps 100]
                                  [--repeats 3] [--only ekf,ukf,iekf,nlpv,mhe,design]
+                                 [--default-allocator]
 
 Every row runs the paper's scenario (two-link arm, paper noise convention, x0_hat = 0, P0 = I,
 Q = 0.1 dt^2 I per step, R = 0.1 I) on the same simulated measurements, jaxobs and peer alike,
@@ -24,6 +25,11 @@ Peers (from the ``bench`` extra; a missing one is skipped with a note):
   window (``benchmarks/mhe.py``'s reference); the MHE row's ratio is per seed-step.
 The design row compares the batched Theorem 1 LMI with one PSD constraint per vertex
 (``benchmarks/design_lmi.py``), in seconds per design.
+
+Every row runs after ``jaxobs.memory.keep_freed_memory()`` (jaxobs and peers in the same
+process; ``--default-allocator``: without): a timed run's output then reuses the previous run's
+freed buffer. Without it glibc maps each output above 32 MB afresh (jaxobs' 64 MB x_hat: 16k
+page faults, a sixth of the EKF's time) while the peers' 16 MB outputs are recycled anyway.
 
 Defaults are sized for a 2-core machine (a few minutes in all); the per-estimator scripts run
 the full sizes (e.g. ``benchmarks/ekf.py``: 1000 seeds x 15000 steps).
@@ -399,13 +405,17 @@ def main(argv=None) -> int:
     ap.add_argument("--mhe-steps", type=int, default=100, help="MHE steps at dt = 0.05")
     ap.add_argument("--iekf-iterations", type=int, default=2)
     ap.add_argument("--only", default=",".join(ALL), help=f"comma-separated subset of {ALL}")
+    ap.add_argument("--default-allocator", action="store_true",
+                    help="leave the C allocator as it is (default: jaxobs.memory."
+                         "keep_freed_memory, for every row and peer)")
     args = ap.parse_args(argv)
     args.only = tuple(w.strip() for w in args.only.split(",") if w.strip())
     bad = [w for w in args.only if w not in ALL]
     if bad:
         ap.error(f"--only: unknown {', '.join(bad)}; expected a subset of {', '.join(ALL)}")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"machine: {machine()}; load average {load:.2f}")
+    print(f"machine: {machine()}; load average {load:.2f}; "
+          f"{_script('ekf').set_allocator(args.default_allocator)}")
     print(f"sizes: {args.seeds} seeds x {args.steps + 1} steps (filters, paper scenario, "
           f"dt = 0.001; peers on the first {args.peer_steps + 1} steps, the Python loop on "
           f"{args.peer_seeds} seeds), MHE {args.mhe_seeds} seeds x {args.mhe_steps + 1} steps "

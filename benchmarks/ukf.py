@@ -32,7 +32,7 @@ from jaxobs.simulate import paper_scenario, simulate
 
 # the sibling benchmark's timer (warm-up, medians), its size arguments and machine line
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from ekf import _time, print_machine, size_arguments  # noqa: E402
+from ekf import _time, print_machine, set_allocator, size_arguments  # noqa: E402
 
 
 def bench(name: str, seeds: int, steps: int, base_steps: int, repeats: int,
@@ -68,6 +68,7 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=2, help="IEKF Gauss-Newton iterations")
     args = ap.parse_args()
     print_machine()
+    print(set_allocator(args.default_allocator))
     for name in args.which.split(","):
         bench(name.strip(), args.seeds, args.steps, min(args.baseline_steps, args.steps),
               args.repeats, args.iterations)

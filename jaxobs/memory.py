@@ -61,3 +61,36 @@ def check_fits(need: int, name: str, value, what: str, hint: str = "") -> None:
     if need > have:
         raise JaxobsError(f"{name}: {value} needs about {human(need)} of memory to {what}; "
                           f"{human(have)} available" + (f"; {hint}" if hint else ""))
+
+
+#: glibc's mallopt parameters (malloc.h)
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+
+
+def keep_freed_memory(limit: int = 1 << 30) -> bool:
+    """Let the C allocator reuse freed arrays of up to ``limit`` bytes instead of returning them
+    to the system: True where it applies (glibc), False elsewhere (nothing changed).
+
+    glibc serves an allocation above its mmap threshold (adaptive, at most 32 MB on 64-bit) by a
+    fresh ``mmap`` and unmaps it when freed, so every run whose output is larger pays a page
+    fault per 4 kB on first touch: 16k faults, about a sixth of the CPU time of the arm's EKF on
+    1000 seeds x 2001 steps (its 64 MB x_hat), and nothing for a 16 MB output, whose buffer the
+    adaptive threshold already recycles. This raises the mmap and trim thresholds
+    (``mallopt``), as ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` in the environment
+    would. Process-wide, and the resident size then stays near its peak: opt-in, for loops of
+    large runs (benchmarks, studies).
+    """
+    import ctypes
+    import ctypes.util
+    import platform
+
+    if not 0 < limit < 1 << 31:  # mallopt takes a C int
+        raise JaxobsError(f"limit: expected bytes in (0, 2**31), got {limit!r}")
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return False
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, int(limit))
+                and libc.mallopt(M_TRIM_THRESHOLD, int(limit)))
