@@ -130,8 +130,9 @@ def main() -> None:
     ap.add_argument("--solver", default="tsit5",
                     help="diffrax solver of ekf-cd and nlpv (default tsit5)")
     args = ap.parse_args()
+    allocator = set_allocator(args.default_allocator)  # before JAX starts its threads
     print_machine()
-    print(set_allocator(args.default_allocator))
+    print(allocator)
     for name in args.which.split(","):
         bench(name.strip(), args.seeds, args.steps, min(args.baseline_steps, args.steps),
               args.repeats, args.solver)

@@ -413,9 +413,9 @@ def main(argv=None) -> int:
     bad = [w for w in args.only if w not in ALL]
     if bad:
         ap.error(f"--only: unknown {', '.join(bad)}; expected a subset of {', '.join(ALL)}")
+    allocator = _script("ekf").set_allocator(args.default_allocator)  # before JAX's threads
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"machine: {machine()}; load average {load:.2f}; "
-          f"{_script('ekf').set_allocator(args.default_allocator)}")
+    print(f"machine: {machine()}; load average {load:.2f}; {allocator}")
     print(f"sizes: {args.seeds} seeds x {args.steps + 1} steps (filters, paper scenario, "
           f"dt = 0.001; peers on the first {args.peer_steps + 1} steps, the Python loop on "
           f"{args.peer_seeds} seeds), MHE {args.mhe_seeds} seeds x {args.mhe_steps + 1} steps "

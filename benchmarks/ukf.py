@@ -67,8 +67,9 @@ def main() -> None:
     ap.add_argument("--which", default="ukf,iekf", help="comma-separated: ukf, iekf")
     ap.add_argument("--iterations", type=int, default=2, help="IEKF Gauss-Newton iterations")
     args = ap.parse_args()
+    allocator = set_allocator(args.default_allocator)  # before JAX starts its threads
     print_machine()
-    print(set_allocator(args.default_allocator))
+    print(allocator)
     for name in args.which.split(","):
         bench(name.strip(), args.seeds, args.steps, min(args.baseline_steps, args.steps),
               args.repeats, args.iterations)

@@ -64,7 +64,7 @@ def check_fits(need: int, name: str, value, what: str, hint: str = "") -> None:
 
 
 #: glibc's mallopt parameters (malloc.h)
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_ARENA_MAX = -1, -3, -8
 
 
 def keep_freed_memory(limit: int = 1 << 30) -> bool:
@@ -75,10 +75,13 @@ def keep_freed_memory(limit: int = 1 << 30) -> bool:
     fresh ``mmap`` and unmaps it when freed, so every run whose output is larger pays a page
     fault per 4 kB on first touch: 16k faults, about a sixth of the CPU time of the arm's EKF on
     1000 seeds x 2001 steps (its 64 MB x_hat), and nothing for a 16 MB output, whose buffer the
-    adaptive threshold already recycles. This raises the mmap and trim thresholds
-    (``mallopt``), as ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` in the environment
-    would. Process-wide, and the resident size then stays near its peak: opt-in, for loops of
-    large runs (benchmarks, studies).
+    adaptive threshold already recycles. This raises the mmap and trim thresholds and keeps
+    every thread on the main arena (``mallopt``; a thread's own arena maps a 64 MB block afresh
+    whatever the threshold: with the thresholds alone, 3 of 5 runs still faulted 15k pages), as
+    ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` and ``MALLOC_ARENA_MAX=1`` in the
+    environment would. Call it before JAX runs anything (its threads keep the arena they
+    started with). Process-wide, and the resident size then stays near its peak: opt-in, for
+    loops of large runs (benchmarks, studies).
     """
     import ctypes
     import ctypes.util
@@ -93,4 +96,4 @@ def keep_freed_memory(limit: int = 1 << 30) -> bool:
     except OSError:
         return False
     return bool(libc.mallopt(M_MMAP_THRESHOLD, int(limit))
-                and libc.mallopt(M_TRIM_THRESHOLD, int(limit)))
+                and libc.mallopt(M_TRIM_THRESHOLD, int(limit)) and libc.mallopt(M_ARENA_MAX, 1))
