@@ -353,7 +353,8 @@ def discrete_predict(system, config: EKFConfig) -> Callable:
 
 def moment_predict(system, config: EKFConfig) -> Callable:
     """predict(x, P, u): the moment ODEs x' = f, P' = F P + P F^T + Q over one sample interval
-    by the tableau of ``config.solver`` with ``config.substeps`` steps."""
+    by the tableau of ``config.solver`` with ``config.substeps`` steps; P mirrored from its
+    upper triangle (``linalg.symmetric``)."""
     Q = jnp.asarray(config.Q)
     f = dynamics_of(system, config.use_input)
     tab = tableau_for(config.solver)
@@ -367,7 +368,8 @@ def moment_predict(system, config: EKFConfig) -> Callable:
             FP = stage(F) @ Pz
             return fx, symmetric(FP + FP.T + Qc)
 
-        return propagate(moments, (x, P), config.dt, tab, config.substeps)
+        x, P = propagate(moments, (x, P), config.dt, tab, config.substeps)
+        return x, symmetric(P)  # without: a full Q left P's lower half apart (n=2: 6 rows, not 5)
 
     return predict
 

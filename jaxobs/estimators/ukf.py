@@ -128,9 +128,11 @@ def ukf_update(x, P, y, h: Callable, R, w: SigmaWeights, mask=None):
 
 
 def ukf_predict(x, P, u, F: Callable, Qd, w: SigmaWeights):
-    """Time update through F(x, u): predicted x (n,), P (n, n) (+ Qd, the per-step Q)."""
+    """Time update through F(x, u): predicted x (n,), P (n, n) (+ Qd, the per-step Q; the sum
+    mirrored from its upper triangle, so the fast path stores and computes the upper half only
+    for any symmetric Qd, not just a diagonal one)."""
     x_p, P_p, _ = unscented_transform(lambda z: F(z, u), x, P, w)
-    return x_p, P_p + Qd
+    return x_p, symmetric(P_p + Qd)
 
 
 def ukf_parts(system, config: EKFConfig, params: UKFParams, measurement: Callable | None):

@@ -105,3 +105,21 @@ def test_other_backends_run_vmap_of_the_step(monkeypatch):
     fast = run_seeds_last(derived, y, t, u)
     np.testing.assert_allclose(fast.x_hat, run_batched(plain, y, t, u).x_hat, rtol=0,
                                atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["ekf", "ekf-cd", "ukf"])
+def test_full_process_noise_keeps_the_upper_half(name):
+    """Every predicted covariance is mirrored from its upper triangle after Q is added, so with
+    a full (non-diagonal) Q too the packed state holds P's upper half only (n + n(n+1)/2 rows;
+    the derived step checks as it traces that the entries stored once stay equal), and the
+    derived run still equals the per-seed one (5 steps)."""
+    system, h = random_model(1)  # n = 2
+    n, p = system.n_states, system.n_outputs
+    M = np.random.default_rng(7).normal(size=(n, n))
+    cfg = E.ekf_config(system, 0.01, 0.05 * (M @ M.T + np.eye(n)), 0.1 * np.eye(p))
+    plain = FILTERS[name](system, cfg, h)
+    derived = seeds_last_of(plain, notes=())
+    assert sum(c.shape[0] for c in derived.init(jnp.zeros(n), 3)) == n + n * (n + 1) // 2
+    t, y, u = data(system, 1, steps=5)
+    np.testing.assert_allclose(run_seeds_last(derived, y, t, u).x_hat,
+                               run_batched(plain, y, t, u).x_hat, rtol=0, atol=1e-10)
