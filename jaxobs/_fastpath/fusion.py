@@ -26,7 +26,8 @@ plan rests on:
    at a cost larger than the copies: a stage's results stay stacked and later stages read their
    rows inside their own ``materialize`` (``_Row``).
 5. Float64 sin and cos are scalar libm calls (about 9.5 ns per element); ``trig.cis`` computes
-   both as vectorized arithmetic in one pass (about 5 ns).
+   both as vectorized arithmetic in one pass (about 5 ns), ``trig.sincos_parts`` the rows of a
+   level whose sine (or cosine) alone is read as float64 rows beside the complex ones.
 
 6. A float64 division costs a few multiplies (vectorized ``vdivpd``); as its own level it costs
    a ``materialize`` (a conditional, a zeroed buffer, a kernel): the filters' step is as fast
@@ -48,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxobs._fastpath.trig import cis
+from jaxobs._fastpath.trig import sincos_parts
 
 MAX_STACK = 8  # XLA:CPU fuses a concatenate of at most 8 operands into one loop
 
@@ -263,11 +264,12 @@ def _group_apply(plan: _Plan, group: list[int], invals: list[list], dots_as_sums
         return tuple(stack_rows([flat[j] for j in idx])
                      for idx in _barrier_layout(plan, group).values())
     if _is_sincos(eqn0):
-        firsts, _ = _sincos_rows(plan, group)
+        parts, _ = _sincos_parts(plan, group)
         shape = eqn0.outvars[0].aval.shape
         args = jnp.stack([jnp.broadcast_to(jnp.asarray(invals[r][0], jnp.float64), shape)
-                          for r in firsts])
-        return cis(args, finish=lambda z: _unpartitioned(z, probe))
+                          for _, firsts in parts for r in firsts])
+        return sincos_parts(args, [(kind, len(firsts)) for kind, firsts in parts],
+                            finish=lambda z: _unpartitioned(z, probe))
     shape = eqn0.outvars[0].aval.shape
     dtype = eqn0.outvars[0].aval.dtype
     stacked = [jnp.stack([jnp.broadcast_to(jnp.asarray(vals[i], dtype), shape)
@@ -297,28 +299,44 @@ def _unpartitioned(rows, probe):
 
 
 def _is_sincos(e) -> bool:
-    """A float64 sin or cos at default accuracy: computed by ``trig.cis``."""
+    """A float64 sin or cos at default accuracy: computed by ``trig.sincos_parts``."""
     return (e.primitive.name in ("sin", "cos") and e.params.get("accuracy") is None
             and e.outvars[0].aval.dtype == jnp.float64)
 
 
-def _sincos_rows(plan: _Plan, group: list[int]) -> tuple[list[int], list[int]]:
-    """For a sin/cos group: the positions in ``group`` of its distinct arguments, and for each
-    equation its row: k for a sin (the imaginary part of row k of ``cis`` of the stacked
-    distinct arguments), n + k for a cos (the real part of row k), n distinct arguments."""
-    firsts: list[int] = []
+def _sincos_parts(plan: _Plan, group: list[int]):
+    """For a sin/cos group: its distinct arguments in parts by what is read of them, [(kind,
+    [position in ``group`` of the first equation of each argument])] with kind "cis" (sin and
+    cos), "sin" or "cos" (empty parts left out), and for each equation (part, row, part of a
+    complex row or None)."""
     slot: dict = {}
-    rows = []
+    firsts: list[int] = []
+    reads: list[set] = []
+    of = []
     for r, i in enumerate(group):
         arg = plan.eqns[i].ins[0]
         key = ("literal", r) if isinstance(arg, plan.Literal) else arg
         if key not in slot:
             slot[key] = len(firsts)
             firsts.append(r)
-        rows.append(slot[key])
-    n = len(firsts)
-    return firsts, [k if plan.eqns[i].eqn.primitive.name == "sin" else n + k
-                    for k, i in zip(rows, group, strict=True)]
+            reads.append(set())
+        reads[slot[key]].add(plan.eqns[i].eqn.primitive.name)
+        of.append(slot[key])
+    kinds = ["cis" if len(rd) == 2 else next(iter(rd)) for rd in reads]
+    parts, where = [], {}
+    for kind in ("cis", "sin", "cos"):
+        members = [k for k, kd in enumerate(kinds) if kd == kind]
+        for row, k in enumerate(members):
+            where[k] = (len(parts), row)
+        if members:
+            parts.append((kind, [firsts[k] for k in members]))
+    refs = []
+    for k, i in zip(of, group, strict=True):
+        part, row = where[k]
+        name = plan.eqns[i].eqn.primitive.name
+        refs.append((part, row, None if parts[part][0] != "cis" else
+                     "imag" if name == "sin" else "real"))
+    return parts, refs
 
 
 def _group_key(e):
@@ -371,13 +389,11 @@ def _run_plan(plan: _Plan, args, dots_as_sums: bool):
                         stacks.append(chunk)
                     known.update(zip([keys[j] for j in idx], refs, strict=True))
             elif _is_sincos(eqn0):
-                firsts, where = _sincos_rows(plan, group)
-                n = len(firsts)
-                known.update((plan.eqns[i].outs[0],
-                              _Row(len(stacks), row, "imag") if row < n
-                              else _Row(len(stacks), row - n, "real"))
-                             for row, i in zip(where, group, strict=True))
-                stacks.append(res)
+                _, refs = _sincos_parts(plan, group)
+                base = len(stacks)
+                known.update((plan.eqns[i].outs[0], _Row(base + part, row, name))
+                             for (part, row, name), i in zip(refs, group, strict=True))
+                stacks.extend(res)
             else:
                 known.update((plan.eqns[i].outs[0], _Row(len(stacks), r))
                              for r, i in enumerate(group))
@@ -397,7 +413,9 @@ def staged(fun: Callable, *example_args, dots_as_sums: bool = True, stage: bool 
     elementwise operations (transcendentals, divisions, square roots) whose inputs are ready are
     computed together inside one ``materialize`` (those of one kind stacked into one operation),
     so each is computed once per seed; the cheap operations between them are left to XLA to fuse.
-    Float64 sin and cos of a level are computed together by ``trig.cis`` (1-2 ulp from libm).
+    Float64 sin and cos of a level are computed together by ``trig.sincos_parts`` (1-2 ulp from
+    libm; an argument whose sin and cos are both read as one complex row, one whose sine or
+    cosine alone is read as a float64 row).
     With ``dots_as_sums`` every ``dot_general`` becomes broadcast products and unrolled sums
     (``without_dots``). The values are the same operations in the same order: identical up to
     the order of additions in the rewritten dots and the last ulp or two of sin and cos.

@@ -13,7 +13,8 @@ libm: at most 1 ulp apart for |x| <= 1e3, 2 ulp near 1e5 (``tests/_fastpath/test
 sin(-0.0) is +0.0 here. Arguments of magnitude ``LIMIT`` or more, NaN and infinities are not
 reduced accurately by this scheme: when any element of the array has one, the whole array goes
 to ``lax.sin`` / ``lax.cos`` instead (one ``lax.cond`` per call), so a diverged seed costs
-speed, never accuracy. ``fusion.staged`` computes every float64 sin and cos this way.
+speed, never accuracy. ``fusion.staged`` computes every float64 sin and cos this way
+(``sincos_parts``: the rows of a level in parts by what is read of them).
 """
 
 from __future__ import annotations
@@ -62,22 +63,40 @@ def cis(x, finish=None):
     One complex output keeps XLA from computing the reduction and both polynomials once per
     output (a sin and a cos returned as two arrays cost twice as much: two loops).
     ``finish``, if given, is applied to the result inside each branch of the range check, so
-    that it fuses with the computation (``_batch`` uses it to keep the loop on one thread).
+    that it fuses with the computation (``fusion`` uses it to keep the loop on one thread).
+    """
+    done = finish if finish is not None else (lambda z: z)
+    return sincos_parts(jnp.asarray(x)[None], (("cis", 1),), lambda z: done(z[0]))[0]
+
+
+def sincos_parts(x, parts, finish=None):
+    """Of the rows of a float64 array x (k, ...), taken in ``parts`` [(kind, number of rows)]
+    in order: cis of a "cis" part (complex128), sin of a "sin" part and cos of a "cos" part
+    (float64), one array per part, all under one range check of x (module docstring).
+
+    A row whose sine alone is read costs its reduction and both polynomials but not the cosine's
+    selection, and is stored and read back as one float64 instead of a complex128: the NLPV
+    observer's sin(q1), sin(q2) (12 of its 19 rows per step) as a "sin" part took 4-11% less
+    CPU per seed-step than all rows as one cis (interleaved A/B, load 5-6, identical numbers).
+    ``finish``, if given, is applied to each result inside each branch (``cis``).
     """
     x = jnp.asarray(x)
     if x.dtype != jnp.float64:
         raise TypeError(f"x: expected a float64 array, got {x.dtype}")
     done = finish if finish is not None else (lambda z: z)
 
-    def fast(v):
-        s, c = _kernels(v)
-        return done(jax.lax.complex(c, s))
-
-    def exact(v):
-        return done(jax.lax.complex(jnp.cos(v), jnp.sin(v)))
+    def each(v, sin_cos):
+        out, start = [], 0
+        for kind, rows in parts:
+            s, c = sin_cos(v[start:start + rows])
+            start += rows
+            out.append(done(jax.lax.complex(c, s) if kind == "cis" else s if kind == "sin"
+                            else c))
+        return tuple(out)
 
     ok = jnp.all(jnp.abs(x) < LIMIT)  # False for NaN or inf too
-    return jax.lax.cond(ok, fast, exact, x)
+    return jax.lax.cond(ok, lambda v: each(v, _kernels),
+                        lambda v: each(v, lambda u: (jnp.sin(u), jnp.cos(u))), x)
 
 
 def sincos(x):

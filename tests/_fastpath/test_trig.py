@@ -50,6 +50,23 @@ def test_float32_goes_to_libm():
         _trig.cis(x)
 
 
+def test_sincos_parts_equal_cis_row_by_row_and_share_one_range_check():
+    x = jnp.asarray(np.random.default_rng(4).uniform(-9, 9, (5, 64)))
+    parts = jax.jit(lambda v: _trig.sincos_parts(v, (("cis", 2), ("sin", 2), ("cos", 1))))
+    both, sin, cos = parts(x)
+    z = jax.jit(_trig.cis)(x)
+    assert both.dtype == jnp.complex128 and sin.dtype == cos.dtype == jnp.float64
+    np.testing.assert_array_equal(both, z[:2])
+    np.testing.assert_array_equal(sin, jnp.imag(z[2:4]))
+    np.testing.assert_array_equal(cos, jnp.real(z[4:]))
+    # one element beyond LIMIT in any part sends every part to libm
+    x_far = x.at[4, 3].set(2.0 * _trig.LIMIT)
+    both, sin, cos = parts(x_far)
+    np.testing.assert_array_equal(sin, jnp.sin(x_far[2:4]))
+    np.testing.assert_array_equal(cos, jnp.cos(x_far[4:]))
+    np.testing.assert_array_equal(jnp.imag(both), jnp.sin(x_far[:2]))
+
+
 def test_staged_sin_cos_equal_the_plain_function():
     def f(x):  # sin and cos of shared and of separate arguments, on two levels
         a, b = x[0], x[1]
