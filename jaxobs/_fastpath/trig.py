@@ -13,7 +13,9 @@ libm: at most 1 ulp apart for |x| <= 1e3, 2 ulp near 1e5 (``tests/_fastpath/test
 sin(-0.0) is +0.0 here. Arguments of magnitude ``LIMIT`` or more, NaN and infinities are not
 reduced accurately by this scheme: when any element of the array has one, the whole array goes
 to ``lax.sin`` / ``lax.cos`` instead (one ``lax.cond`` per call), so a diverged seed costs
-speed, never accuracy. ``fusion.staged`` computes every float64 sin and cos this way
+speed, never accuracy (the check costs about 8% of the NLPV observer's fast step: 146 against
+134 ns per seed-step without it, in-process interleaved A/B, load 5-6; kept).
+``fusion.staged`` computes every float64 sin and cos this way
 (``sincos_parts``: the rows of a level in parts by what is read of them).
 """
 
