@@ -171,6 +171,12 @@ def nlpv_observer(embedding, design: Design, config: NLPVConfig, *,
     estimate of x(t_k), then the model part to t_{k+1} (``integrate.propagate`` with the
     tableau of ``config.solver``). ``use_input=False`` drops B(theta) u (exact for a zero
     input). Diagnostics: innovation y_k - C x^ (p,), theta (n_theta,).
+
+    Missing outputs (``Observation.mask`` (p,) False: a NaN in y) inject nothing: their rows of
+    the injection L (y - C x^) are dropped (backward Euler of x^' = L M (y - C x^), M the
+    present rows: x+ = x^ + L (I/dt + M C L)^-1 M (y - C x^)), and theta and the propagated
+    scheduling read the prediction C x^ in their place. A sample with every output missing is
+    a pure prediction (open loop). Without a mask the step is traced as before.
     """
     check_design(embedding, design)
     sys = embedding.system
@@ -187,16 +193,20 @@ def nlpv_observer(embedding, design: Design, config: NLPVConfig, *,
         return x0
 
     def step(x, obs):
-        theta = theta_out(obs.y)
+        y, Cm = obs.y, C
+        if obs.mask is not None:  # missing outputs: the prediction C x^ in their place
+            y = jnp.where(obs.mask, obs.y, C @ x)
+            Cm = jnp.where(obs.mask[:, None], C, 0.0)
+        theta = theta_out(y)
         L = Ls[0] + jnp.tensordot(theta[gidx], Ls[1:], axes=1)
-        r = obs.y - C @ x
-        xp = stage(x + L @ (small_inverse(jnp.eye(p) / dt + C @ L) @ r))
-        src = obs.y - C @ xp if config.scheduling == "propagated" else theta
+        r = y - C @ x
+        xp = stage(x + L @ (small_inverse(jnp.eye(p) / dt + Cm @ L) @ r))
+        src = y - C @ xp if config.scheduling == "propagated" else theta
         xn = propagate(lambda z: vf(z, src, obs.u), xp, dt, tab, config.substeps)
         return xn, StepOutput(xp, {"innovation": r, "theta": theta})
 
     return Estimator(init, step, sys.n_states, sys.n_outputs, sys.n_inputs, "nlpv",
-                     dt=config.dt)
+                     dt=config.dt, accepts=("mask",))
 
 
 def nlpv_observer_seeds_last(embedding, design: Design, config: NLPVConfig, *,

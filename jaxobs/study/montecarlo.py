@@ -209,7 +209,7 @@ def _prepare_of(build: Callable):
 
 
 #: the built-in estimators that skip a missing (NaN) output sample's update
-SKIPS_MISSING = ("ekf", "ekf-cd", "ukf", "iekf")
+SKIPS_MISSING = ("ekf", "ekf-cd", "ukf", "iekf", "nlpv")
 
 
 def refuse_missing(missing: bool, name: str) -> None:
@@ -233,7 +233,6 @@ def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUN
     from jaxobs.systems.base import ControlAffineSystem
 
     _no_options(unused, "nlpv")
-    refuse_missing(missing, "nlpv")
     if not isinstance(scenario.system, ControlAffineSystem):
         raise JaxobsError(f"nlpv: the NLPV observer needs a control-affine system "
                           f"(ControlAffineSystem), got a {type(scenario.system).__name__} "
@@ -254,7 +253,7 @@ def _nlpv_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUN
     use_input = _uses_input(u)
     est = NL.nlpv_observer_seeds_last(emb, design, cfg, use_input=use_input)
     run, comp = compiled_runner(est, t, u if use_input else None, chunk,
-                                scenario.system.n_outputs, x0_hat)
+                                scenario.system.n_outputs, x0_hat, missing)
     extra = {"observer": {"solver": solver, "substeps": substeps, "scheduling": scheduling,
                           "theta": ("theta(y) clipped into the design's box" if clip is not None
                                     else "theta(y)" if embedding is None else "given embedding"),

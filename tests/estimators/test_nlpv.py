@@ -146,3 +146,61 @@ def test_designs_and_measurements_that_do_not_fit(designs):
         run_seeds_last(NL.nlpv_observer_seeds_last(emb, d, cfg), np.zeros((2, 11, 4)), t)
     with pytest.raises(JaxobsError, match=r"u: expected shape \(11, 2\)"):
         run(NL.nlpv_observer(emb, d, cfg), np.zeros((11, 2)), t, np.zeros((11, 3)))
+
+
+def _gapped(seeds: int = 1):
+    sc = paper_scenario(noise_maps="shared", t_final=0.015)
+    tr = simulate(sc, seeds)
+    return sc, tr, np.array(tr.y)
+
+
+def test_a_missing_sample_is_a_zero_innovation_sample(designs):
+    """Every output of y_5 missing: the run equals the run on y with y_5 replaced by the
+    observer's own prediction C x^_5 (zero innovation, theta(C x^)): the step is open loop."""
+    emb, d = arm_nlpv(), designs["bounded"]
+    sc, tr, y = _gapped()
+    obs = NL.nlpv_observer(emb, d, NL.nlpv_config(sc.dt))
+    y_nan = y[0].copy()
+    y_nan[5] = np.nan
+    got = np.asarray(run(obs, y_nan, tr.t, tr.u).x_hat)
+    y_ref = y[0].copy()
+    y_ref[5] = np.asarray(emb.system.C) @ got[5]
+    ref = np.asarray(run(obs, y_ref, tr.t, tr.u).x_hat)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    full = np.asarray(run(obs, y[0], tr.t, tr.u).x_hat)
+    assert np.abs(full[5:] - got[5:]).max() > 1e-3  # the gap changed the estimate
+
+
+def test_a_missing_output_drops_its_injection_rows(designs):
+    """y_5's second output missing: x^_5 = x^- + delta with delta the backward-Euler step of
+    x' = L M (y - C x) solved as an n x n system, (I + dt L M C) delta = dt L M (y - C x^-),
+    M = diag(1, 0), theta and L at y with the prediction C x^- in the missing row (x^- the
+    prediction: the run with all of y_5 missing)."""
+    emb, d = arm_nlpv(), designs["bounded"]
+    sc, tr, y = _gapped()
+    obs = NL.nlpv_observer(emb, d, NL.nlpv_config(sc.dt))
+    C = np.asarray(emb.system.C)
+    y_all = y[0].copy()
+    y_all[5] = np.nan
+    x_pred = np.asarray(run(obs, y_all, tr.t, tr.u).x_hat)[5]
+    y_one = y[0].copy()
+    y_one[5, 1] = np.nan
+    got = np.asarray(run(obs, y_one, tr.t, tr.u).x_hat)[5]
+    y_eff = np.array([y[0, 5, 0], (C @ x_pred)[1]])
+    L = d.gain(np.asarray(emb.scheduling_from_output(jnp.asarray(y_eff))))
+    M = np.diag([1.0, 0.0])
+    delta = np.linalg.solve(np.eye(4) + sc.dt * L @ M @ C, sc.dt * L @ M @ (y_eff - C @ x_pred))
+    np.testing.assert_allclose(got, x_pred + delta, rtol=0, atol=1e-10)
+    assert np.abs(delta).max() > 1e-4
+
+
+def test_seeds_last_with_missing_outputs_equals_per_seed(designs):
+    emb, d = arm_nlpv(), designs["bounded"]
+    sc, tr, ys = _gapped(3)
+    ys[0, 4, 1] = ys[1, 7] = ys[2, 2, 0] = np.nan
+    cfg = NL.nlpv_config(sc.dt)
+    fast = run_seeds_last(NL.nlpv_observer_seeds_last(emb, d, cfg), ys, tr.t)
+    obs = NL.nlpv_observer(emb, d, cfg)
+    plain = np.stack([np.asarray(run(obs, ys[s], tr.t, tr.u).x_hat) for s in range(3)])
+    assert np.all(np.isfinite(plain))
+    np.testing.assert_allclose(fast.x_hat, plain, rtol=0, atol=1e-10)
