@@ -8,9 +8,10 @@ package) that returns a jaxobs ControlAffineSystem, StateSpaceModel (continuous 
 time, any measurement function) or Scenario (``jaxobs.systems.loading``); without --system the
 paper's two-link arm runs. The data's t gives the sample time (it must be uniform and
 increasing); the data file format is in ``jaxobs.data``. An empty or nan output cell is a
-missing sample: ekf, ekf-cd, ukf and iekf skip that output's update (mhe and nlpv refuse such
-data). The filters' Q and R follow the scenario's noise (``noise_statistics``: the factory's
-Scenario, or variance * I on the system's noise inputs E, D). The estimates are written as CSV
+missing sample: ekf, ekf-cd, ukf and iekf skip that output's update, nlpv injects nothing
+from it, mhe leaves it out of every window's cost (and of its arrival EKF). The filters' Q
+and R follow the scenario's noise (``noise_statistics``: the factory's Scenario, or
+variance * I on the system's noise inputs E, D). The estimates are written as CSV
 or NPZ by --out's extension with the columns t and the system's state names.
 """
 
@@ -120,7 +121,7 @@ def run(args) -> int:
     from jaxobs.commands._common import check_writable
     from jaxobs.data import read_measurements, uniform_step, write_estimates
     from jaxobs.design.io import load_design
-    from jaxobs.study.montecarlo import SKIPS_MISSING, default_design, run_estimator_on_truth
+    from jaxobs.study.montecarlo import default_design, run_estimator_on_truth
     from jaxobs.systems.model import is_discrete
 
     out = check_writable(args.out)
@@ -146,11 +147,6 @@ def run(args) -> int:
         raise JaxobsError(f"--out: a CSV holds one series, --data has {data.y.shape[0]} "
                           "(write .npz)")
     missing = np.isnan(data.y)
-    if missing.any() and args.estimator not in SKIPS_MISSING:
-        k, j = (int(i) for i in np.argwhere(missing)[0][1:])
-        raise JaxobsError(f"--data {args.data!r}: output {data.output_names[j]!r} is missing at "
-                          f"t = {data.t[k]:g}; --estimator {args.estimator} cannot skip missing "
-                          f"samples ({', '.join(SKIPS_MISSING)} can)")
     options = estimator_options(args, system.n_states, dt, is_discrete(system))
     design = None
     if args.estimator == "nlpv":

@@ -209,7 +209,9 @@ class WindowData(NamedTuple):
     """Everything the window cost depends on (all differentiable array leaves).
 
     x_bar (n,) prior mean of node 0, prior_weight (n, n), process_weight (n, n),
-    measurement_weight (p, p), y (K, p), u (K, s), mask (K,) 1.0 where node i has a measurement.
+    measurement_weight (p, p) shared by the nodes, or (K, p, p) one per node (missing outputs:
+    ``node_measurement_weights``), y (K, p), u (K, s), mask (K,) 1.0 where node i has a
+    measurement.
     """
 
     x_bar: Array
@@ -219,6 +221,19 @@ class WindowData(NamedTuple):
     y: Array
     u: Array
     mask: Array
+
+
+def node_measurement_weights(weight, present):
+    """The per-node measurement weights (K, p, p) of a window whose outputs are missing where
+    ``present`` (K, p) is 0.0: node i's weight is that of its present outputs alone,
+    M_i (M_i R M_i + I - M_i)^-1 M_i with R = weight^-1 and M_i = diag(present_i) (the present
+    rows' block of R inverted, the missing rows and columns zero: the measurement with those
+    rows removed, as in the Kalman update ``linalg.masked_rows``; for a diagonal weight, its
+    present rows and columns)."""
+    R = jnp.linalg.inv(weight)
+    m = present[:, :, None] * present[:, None, :]
+    inner = m * R + jax.vmap(jnp.diag)(1.0 - present)
+    return m * jnp.linalg.inv(0.5 * (inner + tr(inner)))
 
 
 class Model(NamedTuple):

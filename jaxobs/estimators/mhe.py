@@ -57,6 +57,7 @@ from jaxobs.estimators._mhe_solvers import (
     WindowData,
     is_linear_output,
     model_at_nodes,
+    node_measurement_weights,
     point_nodes,
     window_cost,
 )
@@ -227,9 +228,11 @@ class MHEState(NamedTuple):
     """What a step carries: the last window's solution z (N+1, n) and its data, the number of
     MHE samples consumed ``count`` (), the full-information prior mean x_bar0 (n,), and the
     arrival EKF's mean x_a (n,) and covariance P (n, n) at the window's first node (used by
-    arrival "ekf"; else left at x0_hat, prior_weight^-1), and the model at z's nodes
+    arrival "ekf"; else left at x0_hat, prior_weight^-1), the model at z's nodes
     (``NodeModel``, the Gauss-Newton solver's last evaluation: the next window's first
-    linearization reuses it, ``warm_nodes``; None for the L-BFGS solvers)."""
+    linearization reuses it, ``warm_nodes``; None for the L-BFGS solvers), and ``present``
+    (K, p): 1.0 where the window's output was measured, 0.0 where it is missing (carried for
+    a run that may have missing outputs, ``mhe_init(..., missing=True)``; else None)."""
 
     z: Array
     window: WindowData
@@ -238,6 +241,7 @@ class MHEState(NamedTuple):
     x_a: Array
     P: Array
     nodes: NodeModel | None = None
+    present: Array | None = None
 
 
 class MHEDiagnostics(NamedTuple):
@@ -359,8 +363,10 @@ def mhe_sample_indices(t, mhe_dt: float) -> np.ndarray:
 # the step on the MHE grid
 
 
-def mhe_init(config: MHEConfig, system, x0_hat) -> MHEState:
-    """The state before the first sample: z the model's free run from x0_hat (u = 0)."""
+def mhe_init(config: MHEConfig, system, x0_hat, missing: bool = False) -> MHEState:
+    """The state before the first sample: z the model's free run from x0_hat (u = 0).
+    ``missing``: the run's samples may have missing outputs (``mhe_step``'s ``mask_k``): the
+    state carries which were measured (``MHEState.present``)."""
     n, p, s = system.n_states, system.n_outputs, system.n_inputs
     K = config.horizon + 1
     F = mhe_model(system, config).transition
@@ -382,26 +388,52 @@ def mhe_init(config: MHEConfig, system, x0_hat) -> MHEState:
     P0 = jnp.linalg.inv(window.prior_weight)
     nodes = (model_at_nodes(mhe_model(system, config), z, window.u, seeds_last=False)
              if config.solver == "gauss-newton" else None)
-    return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0, nodes)
+    present = None
+    if missing:  # the per-node weights of next_window's windows (all measured so far)
+        present = jnp.ones((K, p))
+        window = window._replace(measurement_weight=jnp.broadcast_to(
+            window.measurement_weight, (K, p, p)))
+    return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0, nodes, present)
 
 
-def _arrival_ekf(config: MHEConfig, system, state: MHEState):
+def _arrival_ekf(config: MHEConfig, system, state: MHEState, missing: bool = False):
     """The arrival EKF's step over the leaving node: update with its measurement (the model's
-    output, ``updates.measurement_update``: linear or extended), predict through F."""
+    output, ``updates.measurement_update``: linear or extended; ``missing``: skipping the
+    outputs missing there, ``state.present[0]``), predict through F."""
     n, p = system.n_states, system.n_outputs
     F = mhe_model(system, config).transition
     u0, y0 = state.window.u[0], state.window.y[0]
     Q = jnp.linalg.inv(_weight_matrix(config.process_weight, n))
     R = jnp.linalg.inv(_weight_matrix(config.measurement_weight, p))
-    x, P = measurement_update(system, R)(state.x_a, state.P, y0, u0)[:2]
+    mask = state.present[0] > 0.5 if missing else None
+    x, P = measurement_update(system, R)(state.x_a, state.P, y0, u0, mask=mask)[:2]
     A = jax.jacfwd(F)(x, u0)
     x = F(x, u0)
     P = A @ P @ A.T + Q
     return x, 0.5 * (P + P.T)
 
 
-def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
-    """The next sample's window (WindowData), warm start z (N+1, n), arrival EKF (x_a, P)."""
+def next_present(config: MHEConfig, state: MHEState, mask_k):
+    """The next window's ``MHEState.present`` (K, p) with the new sample's ``mask_k`` (p,)
+    (True: measured) in its slot; ``state.present`` as it is when ``mask_k`` is None."""
+    if mask_k is None:
+        return state.present
+    if state.present is None:
+        raise JaxobsError("mask_k: a sample with a mask needs a state that carries the "
+                          "outputs' presence; expected mhe_init(..., missing=True)")
+    N, k = config.horizon, state.count
+    m = jnp.asarray(mask_k).astype(jnp.float64)
+    fi = state.present.at[jnp.minimum(k, N)].set(m)
+    mw = jnp.concatenate([state.present[1:], m[None]], axis=0)
+    return jnp.where(k <= N, fi, mw)
+
+
+def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None):
+    """The next sample's window (WindowData), warm start z (N+1, n), arrival EKF (x_a, P).
+    ``mask_k`` (p,) bool, False where y_k's output is missing (its entry of y_k then ignored):
+    the window's measurement weight is per node, the missing rows and columns zero
+    (``node_measurement_weights``), and the arrival EKF skips them. None: every output
+    measured (the shared weight, the run traced as without masks)."""
     n, p = system.n_states, system.n_outputs
     N = config.horizon
     K = N + 1
@@ -410,6 +442,8 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
     old = state.window
     full = k <= N
     slot = jnp.minimum(k, N)
+    if mask_k is not None:  # a missing entry's value is never read (weight 0), NaN or not
+        y_k = jnp.where(mask_k, y_k, 0.0)
     # full information (left-aligned, nodes 0..k active)
     y_fi = old.y.at[slot].set(y_k)
     u_fi = old.u.at[slot].set(u_k)
@@ -424,7 +458,7 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
         return jnp.where(full, a, b)
 
     if config.arrival == "ekf":
-        x_a, P = _arrival_ekf(config, system, state)
+        x_a, P = _arrival_ekf(config, system, state, mask_k is not None)
         x_a, P = pick(state.x_a, x_a), pick(state.P, P)
         arrival = x_a
         W_arrival = jnp.linalg.inv(P)
@@ -432,11 +466,14 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
     else:
         x_a, P = state.x_a, state.P
         W_arrival = _weight_matrix(config.arrival_weight, n)
+    Wv = _weight_matrix(config.measurement_weight, p)
+    if mask_k is not None:
+        Wv = node_measurement_weights(Wv, next_present(config, state, mask_k))
     window = WindowData(
         x_bar=pick(state.x_bar0, arrival),
         prior_weight=pick(_weight_matrix(config.prior_weight, n), W_arrival),
         process_weight=_weight_matrix(config.process_weight, n),
-        measurement_weight=_weight_matrix(config.measurement_weight, p),
+        measurement_weight=Wv,
         y=pick(y_fi, y_mw),
         u=pick(u_fi, u_mw),
         mask=pick(mask_fi, jnp.ones(K)),
@@ -475,14 +512,22 @@ def warm_nodes(model: Model, state: MHEState, z0, window: WindowData) -> NodeMod
     return nodes._replace(hz=base.hz.at[slot].set(h), H=base.H.at[slot].set(H))
 
 
-def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k):
-    """Consume the MHE sample (y_k (p,), u_k (s,)): (new state, x_hat (n,), SolveInfo)."""
-    window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k)
+def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None):
+    """Consume the MHE sample (y_k (p,), u_k (s,)): (new state, x_hat (n,), SolveInfo).
+    ``mask_k`` (p,) bool: False where y_k's output is missing (``next_window``; the state from
+    ``mhe_init(..., missing=True)``)."""
+    window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k, mask_k)
     model = mhe_model(system, config)
     nodes0 = None if state.nodes is None else warm_nodes(model, state, z0, window)
     z, info, nodes = solve_window_warm(model, _spec(config), z0, window, nodes0)
     x_hat = z[jnp.minimum(state.count, config.horizon)]
-    return MHEState(z, window, state.count + 1, state.x_bar0, x_a, P, nodes), x_hat, info
+    present = next_present(config, state, mask_k)
+    kept = window
+    if present is not None and mask_k is None:  # a state with presence keeps per-node weights
+        Wv = window.measurement_weight
+        kept = window._replace(measurement_weight=jnp.broadcast_to(Wv, (z.shape[0], *Wv.shape)))
+    return (MHEState(z, kept, state.count + 1, state.x_bar0, x_a, P, nodes, present), x_hat,
+            info)
 
 
 def window_objective(config: MHEConfig, system, z, window: WindowData):
@@ -508,7 +553,8 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
     is the model's prediction (the same discretisation at meas_dt) from the last one.
     Diagnostics: ``MHEDiagnostics`` per measurement sample; ``outputs=("window",)`` adds each
     step's window trajectory (N+1, n) (the smoothed estimates; N+1 n floats per step, so off
-    by default).
+    by default). A NaN in y (``Observation.mask``) is a missing output: it drops out of every
+    window that holds its node and out of the arrival EKF (``next_window``).
     """
     check_config(config, system)
     outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs)
@@ -521,11 +567,11 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
 
     def init(x0_hat):
         x0_hat = jnp.asarray(x0_hat, dtype=jnp.float64)
-        return _EstState(mhe_init(config, system, x0_hat), jnp.asarray(0, jnp.int32), x0_hat,
-                         jnp.zeros(system.n_inputs))
+        return _EstState(mhe_init(config, system, x0_hat, missing=True),
+                         jnp.asarray(0, jnp.int32), x0_hat, jnp.zeros(system.n_inputs))
 
     def solve(st: _EstState, obs: Observation):
-        mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u)
+        mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u, obs.mask)
         return mhe, x_hat, MHEDiagnostics(info.iterations, info.cost, info.grad_norm,
                                           info.converged, jnp.asarray(True),
                                           mhe.z if keep_window else None)
@@ -540,7 +586,8 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
         mhe, x_hat, diag = jax.lax.cond(st.tick % kk == 0, solve, predict, st, obs)
         return _EstState(mhe, st.tick + 1, x_hat, obs.u), StepOutput(x_hat, diag)
 
-    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe")
+    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe",
+                     accepts=("mask",))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -580,18 +627,20 @@ class _ByIdentity:
 
 
 @functools.partial(jax.jit, static_argnames=("system_box",))
-def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0):
+def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None):
     system = system_box.obj
+    missing = mask is not None
 
-    def one(yy, x00):
+    def one(yy, x00, mm=None):
         def body(st, inp):
             st, x_hat, info = mhe_step(config, system, st, *inp)
             return st, (x_hat, info)
 
-        _, (xs, infos) = jax.lax.scan(body, mhe_init(config, system, x00), (yy, u))
+        data = (yy, u, mm) if missing else (yy, u)
+        _, (xs, infos) = jax.lax.scan(body, mhe_init(config, system, x00, missing), data)
         return xs, infos
 
-    xs, infos = _chunked_vmap(one, (y, x0), SEED_CHUNK)
+    xs, infos = _chunked_vmap(one, (y, x0, mask) if missing else (y, x0), SEED_CHUNK)
     diag = MHEDiagnostics(infos.iterations, infos.cost, infos.grad_norm, infos.converged,
                           jnp.ones_like(infos.converged))
     return EstimateResult(xs, diag)
@@ -604,12 +653,15 @@ def run_mhe_batched(
     t,
     u=None,
     x0_hat=None,
+    mask=None,
 ) -> EstimateResult:
     """Run the MHE for a batch of seeds on the MHE grid.
 
     y (S, N+1, p) measurements on the grid t (N+1,), u (N+1, s) or None (zero), x0_hat (n,) or
     (S, n) (default zero). The MHE sees samples ``mhe_sample_indices(t, config.mhe_dt)``
     (M+1 of them) and returns x_hat (S, M+1, n) with ``MHEDiagnostics`` (S, M+1) per step.
+    Missing outputs: ``mask`` (S, N+1, p) bool, False where y's entry is missing, or a NaN in
+    a concrete y (``make_mhe``); None with no NaN: the run traced without masks.
     Seeds run ``SEED_CHUNK`` at a time (vmap within, lax.map across chunks).
     Differentiable w.r.t. the weights in ``config`` (and y, x0_hat).
     """
@@ -632,9 +684,17 @@ def run_mhe_batched(
     if x0_hat.shape == (n,):
         x0_hat = jnp.broadcast_to(x0_hat, (S, n))
     check_shape("x0_hat", x0_hat, (S, n))
-    y = jnp.asarray(y, dtype=jnp.float64)[:, idx]
+    if mask is None and not isinstance(y, jax.core.Tracer) and np.isnan(np.asarray(y)).any():
+        mask = ~np.isnan(np.asarray(y))
+    if mask is not None:
+        check_shape("mask", mask, jnp.shape(y))
+        mask = jnp.asarray(mask, dtype=bool)
+        y = jnp.where(mask, jnp.asarray(y, dtype=jnp.float64), 0.0)[:, idx]
+        mask = mask[:, idx]
+    else:
+        y = jnp.asarray(y, dtype=jnp.float64)[:, idx]
     u = jnp.asarray(u, dtype=jnp.float64)[idx]
-    return _run_core(config, _ByIdentity(system), y, u, x0_hat)
+    return _run_core(config, _ByIdentity(system), y, u, x0_hat, mask)
 
 
 def noise_model_config(scenario, mhe_dt: float, **kw) -> MHEConfig:

@@ -10,8 +10,9 @@ estimator once and returns a ``Prepared``: ``run(y)`` maps measurements y (S, N+
 grid, or a coarser one), and ``extra`` records its settings. Every built-in entry takes the
 options ``x0_hat`` (n,) (the start of every seed's estimate, default zero) and, except nlpv,
 ``P0`` (n, n) (the initial covariance; MHE's prior weight is its inverse).
-``run_estimator_on_truth`` adds ``missing=True`` when y holds NaN (missing samples): the
-filters then build the run that skips them (``compiled_runner``), nlpv and mhe refuse.
+``run_estimator_on_truth`` adds ``missing=True`` when y holds NaN (missing samples): every
+built-in entry then skips them (the filters and nlpv by ``compiled_runner``'s mask, mhe by
+``run_mhe_batched``'s).
 ``register_estimator`` adds one (the lead adds "mhe", "ukf", "iekf" this way) without touching
 the rest of the study.
 
@@ -206,18 +207,6 @@ def _prepare_of(build: Callable):
 
     prepare.build = build
     return prepare
-
-
-#: the built-in estimators that skip a missing (NaN) output sample's update
-SKIPS_MISSING = ("ekf", "ekf-cd", "ukf", "iekf", "nlpv")
-
-
-def refuse_missing(missing: bool, name: str) -> None:
-    """The one-line refusal of y with NaN (missing samples) by an estimator that cannot skip
-    them."""
-    if missing:
-        raise JaxobsError(f"y: holds NaN (missing samples); {name} cannot skip them "
-                          f"({', '.join(SKIPS_MISSING)} can)")
 
 
 def _no_options(unused: dict, name: str) -> None:
@@ -756,7 +745,6 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
     if mhe_dt is None:  # a discrete-time model steps once per sample
         mhe_dt = scenario.dt if is_discrete(scenario.system) else 0.05
 
-    refuse_missing(missing, "mhe")
     if P0 is not None:  # the full-information prior's weight is the inverse covariance
         options["prior_weight"] = np.linalg.inv(np.asarray(P0, dtype=float))
     if weighting is None:
@@ -775,7 +763,8 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
     t_hat = t_np[mhe_sample_indices(t_np, config.mhe_dt)]
     u_arg = None if not _uses_input(u) else jnp.asarray(u)
     x0 = None if x0_hat is None else np.asarray(x0_hat, dtype=float)
-    run_jit = jax.jit(lambda yy: run_mhe_batched(config, scenario.system, yy, t_np, u_arg, x0))
+    run_jit = jax.jit(lambda yy, mm: run_mhe_batched(config, scenario.system, yy, t_np, u_arg,
+                                                     x0, mask=mm))
     diags = []
     extra = {"mhe": {"weighting": weighting, "mhe_dt": config.mhe_dt, "horizon": config.horizon,
                      "solver": config.solver, "max_iters": config.max_iters, "tol": config.tol,
@@ -789,7 +778,10 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
         k = y.shape[0]
         if k < chunk:  # pad to the compiled size
             y = jnp.concatenate([y, jnp.broadcast_to(y[-1:], (chunk - k,) + y.shape[1:])])
-        res = jax.block_until_ready(run_jit(y))
+        gaps = missing and bool(jnp.isnan(y).any())  # the mask only where there are gaps
+        mask = ~jnp.isnan(y) if gaps else None
+        res = jax.block_until_ready(run_jit(jnp.where(jnp.isnan(y), 0.0, y) if gaps else y,
+                                            mask))
         diags.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:k], res.diagnostics))
         joined = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *diags)
         extra["convergence"] = convergence_statistics(joined)

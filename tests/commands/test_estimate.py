@@ -210,12 +210,76 @@ def test_estimate_skips_missing_samples(tmp_path, monkeypatch, capsys):
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
+def test_estimate_mhe_skips_missing_samples(tmp_path, monkeypatch, capsys):
+    """`--estimator mhe` on a CSV with empty and nan cells (y = (sin angle, rate), rk4): the
+    estimates on the MHE grid equal the per-seed ``make_mhe`` run (``base.run``, the mask from
+    the NaN) with the command's weights (the scenario's noise model, EKF arrival), 1e-10."""
+    import sys
+
+    from jaxobs.estimators import run as run_one
+    from jaxobs.estimators.mhe import make_mhe, mhe_sample_indices, noise_model_config
+
+    name = "jaxobs_test_two_outputs_mhe"
+    (tmp_path / f"{name}.py").write_text(TWO_OUTPUTS)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    t = np.arange(31) * 0.01
+    y = np.stack([np.sin(0.5 * np.cos(3.13 * t)), -1.5 * np.sin(3.13 * t)], 1)
+    y += 0.05 * np.random.default_rng(2).normal(size=y.shape)
+    y[5, 1] = y[10] = y[12, 0] = y[20, 0] = np.nan  # rows 5, 10, 20 are MHE samples
+    cell = [[("" if (k, j) == (5, 1) else "nan" if np.isnan(v) else repr(v))
+             for j, v in enumerate(row)] for k, row in enumerate(y.tolist())]
+    (tmp_path / "y.csv").write_text("t,s,r\n" + "".join(
+        f"{a!r},{b},{c}\n" for a, (b, c) in zip(t.tolist(), cell, strict=True)))
+    argv = ["estimate", "--system", f"{name}:scenario", "--data", "y.csv", "--estimator",
+            "mhe", "--horizon", "3", "--x0-hat", "0.3,0", "--out", "x.csv"]
+    assert main(argv) == 0
+    assert "5 missing output sample(s) skipped" in capsys.readouterr().out
+    got = np.loadtxt(tmp_path / "x.csv", delimiter=",", skiprows=1)
+    idx = mhe_sample_indices(t, 0.05)
+    np.testing.assert_allclose(got[:, 0], t[idx], rtol=0, atol=1e-12)
+    scenario = user_scenario(load_factory(f"{name}:scenario"), dt=0.01, t_final=0.3)
+    est = make_mhe(scenario.system, noise_model_config(scenario, 0.05, horizon=3), 0.01)
+    want = np.asarray(run_one(est, y, t, x0_hat=np.array([0.3, 0.0])).x_hat)[idx]
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got[:, 1:], want, rtol=0, atol=1e-10)
+
+
+def test_estimate_nlpv_skips_missing_samples(tmp_path, capsys):
+    """`--estimator nlpv` (the arm, a saved design) on a CSV with an empty cell and a nan row:
+    the estimates equal the registry's run of the same design on y with NaN there (the
+    seeds-last observer with the mask: tests/estimators/test_nlpv.py), and the gaps matter."""
+    from jaxobs.design.io import save_design
+    from jaxobs.simulate import paper_scenario
+    from jaxobs.study.montecarlo import default_design
+
+    sc = paper_scenario(t_final=0.02)
+    tr = simulate(sc, 1)
+    t, y = np.asarray(tr.t), np.array(tr.y[0])
+    full = y.copy()
+    y[4, 0] = y[9] = np.nan
+    cell = [["" if (k, j) == (4, 0) else "nan" if np.isnan(v) else repr(v) for j, v in
+             enumerate(row)] for k, row in enumerate(y.tolist())]
+    (tmp_path / "y.csv").write_text("t,q1_meas,q2_meas\n" + "".join(
+        f"{a!r},{b},{c}\n" for a, (b, c) in zip(t.tolist(), cell, strict=True)))
+    design = default_design(gain_bound=100.0)
+    save_design(design, tmp_path / "design.json")
+    argv = ["estimate", "--data", str(tmp_path / "y.csv"), "--estimator", "nlpv", "--design",
+            str(tmp_path / "design.json"), "--out", str(tmp_path / "x.csv")]
+    assert main(argv) == 0
+    assert "3 missing output sample(s) skipped" in capsys.readouterr().out
+    got = np.loadtxt(tmp_path / "x.csv", delimiter=",", skiprows=1)[:, 1:]
+    _, want, _ = run_estimator_on_truth("nlpv", sc, t, y[None], design=design)
+    _, ungapped, _ = run_estimator_on_truth("nlpv", sc, t, full[None], design=design)
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, want[0], rtol=0, atol=1e-12)
+    assert np.abs(got[9:] - ungapped[0, 9:]).max() > 1e-6
+
+
 @pytest.mark.parametrize("text, flags, message", [
     ("t,angle_meas\n0,\n0.01,\n0.02,nan\n", [],
      "output 'angle_meas' is missing \\(NaN\\) at every sample"),
     ("t,angle_meas\n0,1\nnan,2\n0.02,3\n", [], "t at sample 1 is not a finite number"),
-    ("t,angle_meas\n0,1\n0.01,\n0.02,3\n", ["--estimator", "mhe"],
-     "output 'angle_meas' is missing at t = 0.01; --estimator mhe cannot skip missing"),
 ])
 def test_estimate_refuses_unusable_gaps(user_module, tmp_path, capsys, text, flags, message):
     (tmp_path / "y.csv").write_text(text)

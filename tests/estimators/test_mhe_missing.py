@@ -1,0 +1,206 @@
+"""MHE with missing outputs (NaN in y): every window's optimum equals scipy's least squares of
+the window cost with the missing residual rows removed, the arrival EKF skips the same outputs,
+the batched runner equals the per-seed estimator, and the implicit gradient stays right."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from jaxobs.estimators import base
+from jaxobs.estimators.mhe import (
+    MHEConfig,
+    discretise,
+    make_mhe,
+    mhe_init,
+    mhe_sample_indices,
+    mhe_step,
+    next_window,
+    noise_model_config,
+    run_mhe_batched,
+    window_objective,
+)
+from jaxobs.simulate import paper_scenario, simulate
+
+WV = np.array([[10.0, 3.0], [3.0, 5.0]])  # correlated: removing a row is not zeroing it
+GAPS = ((2, 1), (4, 0), (4, 1), (6, 0))  # (MHE sample, output): sample 4 has neither
+
+
+@pytest.fixture(scope="module")
+def gapped():
+    sc = paper_scenario(dt=0.025, t_final=0.45)
+    tr = simulate(sc, 2)
+    idx = mhe_sample_indices(tr.t, 0.05)
+    y = np.array(tr.y[0, idx])
+    for k, j in GAPS:
+        y[k, j] = np.nan
+    return sc, tr, idx, y
+
+
+def _sequence(cfg, system, y, u):
+    """Each MHE sample's window, warm start, optimum, estimate and arrival EKF (x_a, P) over
+    y (M, p) with NaN, run by ``mhe_step`` with the mask."""
+    mask = ~np.isnan(y)
+
+    @jax.jit
+    def scan(y, u, mask):
+        def body(st, inp):
+            window, z_warm, arrival = next_window(cfg, system, st, *inp)
+            st, x_hat, info = mhe_step(cfg, system, st, *inp)
+            return st, (window, z_warm, st.z, x_hat, info, arrival)
+
+        return jax.lax.scan(body, mhe_init(cfg, system, jnp.zeros(4), missing=True),
+                            (y, u, mask))[1]
+
+    return jax.tree.map(np.asarray, scan(jnp.asarray(np.nan_to_num(y, nan=7.0)), u, mask))
+
+
+def _present_whitening(cfg, y, k):
+    """Per node of MHE sample k's window: the whitening of its present outputs, (K, p, p) with
+    Lv_i Lv_i^T = (R[P, P])^-1 in the present rows P (R = Wv^-1), zero elsewhere (built
+    here in numpy from the gap pattern, not from the window)."""
+    N, p = cfg.horizon, WV.shape[0]
+    R = np.linalg.inv(WV)
+    out = np.zeros((N + 1, p, p))
+    for i in range(N + 1):
+        j = i if k <= N else k - N + i
+        if j > k:
+            continue  # a node without a measurement yet (full information)
+        P = np.flatnonzero(~np.isnan(y[j]))
+        if P.size:
+            out[i][np.ix_(P, P)] = np.linalg.cholesky(np.linalg.inv(R[np.ix_(P, P)]))
+    return out
+
+
+def _residual(zf, window, L0, Lw, Lv):
+    """The reference window residual r (|r|^2 = the cost without the missing rows)."""
+    from jaxobs.systems.two_link_arm import two_link_arm
+
+    system = two_link_arm()
+    F = discretise(system, 0.05)
+    z = zf.reshape(window.y.shape[0], 4)
+    r0 = L0.T @ (z[0] - window.x_bar)
+    rw = (z[1:] - jax.vmap(F)(z[:-1], window.u[:-1])) @ Lw
+    rv = jnp.einsum("ka,kab->kb", window.y - z @ system.C.T, Lv)
+    return jnp.concatenate([r0, rw.ravel(), rv.ravel()])
+
+
+def _reference_cost(zf, *args):
+    return jnp.sum(_residual(zf, *args) ** 2)
+
+
+# compiled once for every window
+RES, JAC = jax.jit(_residual), jax.jit(jax.jacfwd(_residual))
+COST, GRAD, HESS = (jax.jit(f) for f in (_reference_cost, jax.grad(_reference_cost),
+                                         jax.hessian(_reference_cost)))
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "lbfgs"])
+def test_every_window_with_gaps_matches_scipy(gapped, solver):
+    """Windows 0..8 (horizon 3: growing, then moving) over a gap of one output (samples 2, 6)
+    and of a whole sample (4), with a correlated measurement weight: the optimum equals
+    scipy's LM solution (polished by two Newton steps of the reference cost) to 1e-8, and the
+    window cost at it equals the reference |r|^2 to 1e-12."""
+    sc, tr, idx, y = gapped
+    cfg = MHEConfig(mhe_dt=0.05, horizon=3, measurement_weight=WV, solver=solver, tol=1e-10,
+                    step_tol=0.0 if solver == "lbfgs" else 1e-12)
+    windows, z_warm, z_opt, x_hat, info, _ = _sequence(cfg, sc.system, y, tr.u[idx])
+    assert info.converged.all(), info
+    L0 = np.linalg.cholesky(np.eye(4) * 100.0)
+    Lw = np.linalg.cholesky(np.eye(4) * 200.0)
+    for k in range(y.shape[0]):
+        window = jax.tree.map(lambda a, k=k: jnp.asarray(a[k]), windows)
+        L0k = np.eye(4) if k <= cfg.horizon else L0  # full information: l0 = I
+        args = (window, jnp.asarray(L0k), jnp.asarray(Lw),
+                jnp.asarray(_present_whitening(cfg, y, k)))
+        sol = least_squares(lambda v, args=args: np.asarray(RES(v, *args)), z_warm[k].ravel(),
+                            jac=lambda v, args=args: np.asarray(JAC(v, *args)), method="lm",
+                            x_scale="jac", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=2000)
+        ref = sol.x
+        for _ in range(2):
+            ref = ref - np.linalg.solve(np.asarray(HESS(ref, *args)),
+                                        np.asarray(GRAD(ref, *args)))
+        np.testing.assert_allclose(z_opt[k].ravel(), ref, rtol=0, atol=1e-8,
+                                   err_msg=f"window {k}")
+        np.testing.assert_allclose(x_hat[k], ref.reshape(-1, 4)[min(k, 3)], rtol=0, atol=1e-8)
+        ours = float(window_objective(cfg, sc.system, jnp.asarray(z_opt[k]), window))
+        assert ours == pytest.approx(float(COST(z_opt[k].ravel(), *args)), rel=1e-12)
+    full = _sequence(cfg, sc.system, np.array(tr.y[0, idx]), tr.u[idx])[3]
+    assert np.abs(full[4:] - x_hat[4:]).max() > 1e-3  # the gaps changed the estimates
+
+
+def test_arrival_ekf_skips_the_missing_outputs(gapped):
+    """arrival "ekf", horizon 1: the arrival EKF's (x_a, P) of each moving window equals a
+    numpy EKF over the leaving samples with the missing rows removed (C, y, R = Wv^-1 rows),
+    1e-10; it passes samples 2 (one output), 4 (none) and 6 (one output)."""
+    sc, tr, idx, y = gapped
+    cfg = MHEConfig(mhe_dt=0.05, horizon=1, measurement_weight=WV, arrival="ekf", tol=1e-12)
+    _, _, _, _, _, (x_a, P_a) = _sequence(cfg, sc.system, y, tr.u[idx])
+    F = discretise(sc.system, 0.05)
+    dF = jax.jacfwd(F)
+    C, R, Q = np.asarray(sc.system.C), np.linalg.inv(WV), np.eye(4) / 200.0
+    x, P = np.zeros(4), np.eye(4)
+    for k in range(2, y.shape[0]):  # window k (moving from k = 2) has left sample k - 2
+        j = k - 2
+        rows = np.flatnonzero(~np.isnan(y[j]))
+        if rows.size:
+            Cj, Rj = C[rows], R[np.ix_(rows, rows)]
+            K = P @ Cj.T @ np.linalg.inv(Cj @ P @ Cj.T + Rj)
+            x = x + K @ (y[j, rows] - Cj @ x)
+            P = (np.eye(4) - K @ Cj) @ P
+        u = np.asarray(tr.u[idx[j]])
+        A = np.asarray(dF(jnp.asarray(x), jnp.asarray(u)))
+        x, P = np.asarray(F(jnp.asarray(x), jnp.asarray(u))), A @ P @ A.T + Q
+        np.testing.assert_allclose(x_a[k], x, rtol=0, atol=1e-10, err_msg=f"window {k}")
+        np.testing.assert_allclose(P_a[k], P, rtol=1e-10, atol=1e-12, err_msg=f"window {k}")
+
+
+def test_batched_runner_with_gaps_equals_the_estimator(gapped):
+    """run_mhe_batched on y with NaN (two seeds, gaps in one) == make_mhe per seed on the
+    measurement grid (``base.run``: the mask from the NaN), 1e-10, noise-model weights with
+    the EKF arrival; a NaN between MHE samples is never read."""
+    sc, tr, idx, _ = gapped
+    ys = np.array(tr.y)
+    ys[0, idx[2], 1] = ys[0, idx[5]] = ys[0, idx[5] + 1, 0] = np.nan
+    cfg = noise_model_config(sc, 0.05, horizon=3)
+    fast = np.asarray(run_mhe_batched(cfg, sc.system, ys, tr.t, tr.u).x_hat)
+    per_seed = base.run_batched(make_mhe(sc.system, cfg, sc.dt), ys, tr.t, tr.u)
+    np.testing.assert_allclose(np.asarray(per_seed.x_hat)[:, idx], fast, rtol=0, atol=1e-10)
+    assert np.all(np.isfinite(fast))
+
+
+def test_implicit_gradient_with_gaps_matches_finite_differences(gapped):
+    """d x*/d(process weight, measurement weight, y_6) of the moving window of sample 6 (nodes 3..6:
+    sample 4 missing, sample 6's first output; the weight per node through
+    ``node_measurement_weights``, the window's own at p = 0) by
+    the implicit derivative == central differences of the solver's optimum."""
+    from jaxobs.estimators._mhe_solvers import Model, node_measurement_weights
+    from jaxobs.estimators.mhe_optax import SolverSpec, solve_window
+
+    sc, tr, idx, y = gapped
+    cfg = MHEConfig(mhe_dt=0.05, horizon=3, measurement_weight=WV)
+    windows, z_warm = _sequence(cfg, sc.system, y[:7], tr.u[idx[:7]])[:2]
+    window = jax.tree.map(lambda a: jnp.asarray(a[6]), windows)
+    present = jnp.asarray(~np.isnan(y[3:7]), dtype=float)
+    model = Model(discretise(sc.system, 0.05), np.asarray(sc.system.C))
+    spec = SolverSpec("gauss-newton", 200, 1e-13, 0.0, 0.0)
+
+    @jax.jit
+    def x_star(p):
+        d = window._replace(process_weight=window.process_weight * jnp.exp(p[0]),
+                            measurement_weight=node_measurement_weights(WV * jnp.exp(p[1]),
+                                                                        present),
+                            y=window.y.at[-1].add(p[2:]))
+        return solve_window(model, spec, jnp.asarray(z_warm[6]), d)[0][-1]
+
+    np.testing.assert_allclose(window.measurement_weight,
+                               node_measurement_weights(jnp.asarray(WV), present), atol=1e-12)
+    p0 = jnp.zeros(4)
+    jac = np.asarray(jax.jit(jax.jacfwd(x_star))(p0))
+    eps = 1e-5
+    fd = np.stack([(x_star(p0.at[i].add(eps)) - x_star(p0.at[i].add(-eps))) / (2 * eps)
+                   for i in range(4)], axis=-1)
+    np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
+    assert np.all(np.abs(fd[:, [0, 1, 3]]).max(axis=0) > 1e-4)  # they move the estimate
+    assert np.all(jac[:, 2] == 0.0) and np.all(fd[:, 2] == 0.0)  # the missing y_6,0 does not
