@@ -3,8 +3,9 @@
 CSV: a header row naming ``t``, the outputs (any names, in order) and optionally the inputs
 (``u1..us`` or the system's input names); one row per sample, every cell a number; lines
 starting with ``#`` before the header are comments. An output cell that is empty or ``nan`` is a
-missing sample of that output (the Kalman-type filters skip its update; the other outputs of the
-row are used); ``t`` and the inputs must be complete, and no output may be missing everywhere.
+missing sample of that output (every estimator skips it: the Kalman-type filters' update, MHE's
+window cost, the NLPV observer's injection; the other outputs of the row are used); ``t`` and
+the inputs must be complete, and no output may be missing everywhere.
 
     t,y1,y2
     0.000,1.02,0.97

@@ -7,8 +7,11 @@ z (K, n) (multiple shooting; the process noises are omega_i = z_{i+1} - F(z_i, u
                              + sum_i m_i |y_i - h(z_i)|^2_Wv
 
 with P the prior (arrival) weight and m_i in {0, 1} masking nodes without a measurement yet
-(the full-information phase). The Gauss-Newton Hessian of J/2 is block tridiagonal, so a step
-is a block-Cholesky (Riccati / RTS-like) sweep over the nodes: O(K n^3).
+(the full-information phase). Wv may be one per node (``WindowData.measurement_weight``
+(K, p, p)): zero in the rows and columns of a node's missing outputs, which then add nothing
+(``node_measurement_weights``); the block algebra takes either. The Gauss-Newton Hessian of
+J/2 is block tridiagonal, so a step is a block-Cholesky (Riccati / RTS-like) sweep over the
+nodes: O(K n^3).
 
 The solvers (``mhe_optax``) return the optimum through ``attach_implicit``: forward it is the
 identity, and its JVP is the implicit-function-theorem derivative dz* = -H^-1 d(grad J) with H

@@ -22,6 +22,11 @@ node (and, in the implicit gradient, its curvature); the arrival EKF updates thr
   x_bar = F(chi_{0|k-1}), with weight ``arrival_weight`` (the paper's 100 I; arrival "fixed").
   arrival "ekf" replaces it by an EKF running N samples behind (the usual arrival-cost update).
 - warm start: the previous solution shifted by one node, the new node predicted by F.
+- missing outputs (a NaN in y: ``make_mhe`` through ``Observation.mask``, ``run_mhe_batched``
+  from y or its ``mask``): a node's measurement term keeps only its present outputs, with
+  weight (R_present)^-1, R = Wv^-1 (for a diagonal Wv its present rows and columns;
+  ``_mhe_solvers.node_measurement_weights``), in every window that holds the node, and the
+  arrival EKF skips them in its update. A run without NaN is traced as before (the shared Wv).
 
 Defaults are the paper's: Euler discretisation, l0 = I, arrival 100 I, and its stage weight
 200 I on the process noise. The paper prints the stage weight as 200 I_4 (a 4x4, the size of
