@@ -5,7 +5,8 @@
                [--out fit.json]
 
 --system and --data as for ``jaxobs estimate`` (the same file formats, ``jaxobs.data``; a
-.npz may hold several series (S, N+1, p): their log-likelihoods are summed). --params names
+.npz may hold several series (S, N+1, p): their log-likelihoods are summed; a missing output,
+an empty or nan cell, is left out of the likelihood, as the filter skips it). --params names
 the covariances to learn, a comma-separated subset of Q (the process-noise intensity; per step
 for a discrete-time model), R (per sample) and P0; each is a full symmetric positive definite
 matrix (log-Cholesky parametrization), started from the scenario's noise statistics (as
@@ -62,6 +63,7 @@ def learnable(text: str) -> tuple[str, ...]:
 def run(args) -> int:
     import json
 
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -81,11 +83,11 @@ def run(args) -> int:
     out = None if args.out is None else check_writable(args.out)
     if out is not None and out.suffix.lower() != ".json":
         raise JaxobsError(f"--out: expected a .json file, got {str(out)!r}")
-    probe = read_measurements(args.data)
+    probe = read_measurements(args.data, missing=True)
     dt = uniform_step(probe.t, what=f"--data {args.data!r}", needs="jaxobs fit")
     scenario = estimate_scenario(args.system, dt, (probe.t.size - 1) * dt, args.variance)
     system = scenario.system
-    data = read_measurements(args.data, system)
+    data = read_measurements(args.data, system, missing=True)
     n = system.n_states
     P0 = None if args.P0 is None else covariance_from_flag("--P0", args.P0, n)
     cfg = E.config_for(scenario, P0=P0, use_input=data.u is not None)
@@ -100,13 +102,16 @@ def run(args) -> int:
     est = build(system, cfg)
     t = jnp.asarray(data.t - data.t[0])
     u = None if data.u is None else jnp.asarray(data.u)
-    y = jnp.asarray(data.y)
+    y = np.asarray(data.y)  # concrete: a NaN (missing output) is left out of the likelihood
     n_samples = y.shape[0] * y.shape[1]
 
-    def loglik(params, y):
-        return jnp.sum(E.log_likelihood(est.with_config(**params), y, t, u, x0)) / n_samples
+    def loglik(params, _):
+        # y stays concrete inside the jitted step (a NaN is then a missing output whose density
+        # the filter leaves out, ``base.extras_for``); what involves params is still traced
+        with jax.ensure_compile_time_eval():
+            return jnp.sum(E.log_likelihood(est.with_config(**params), y, t, u, x0)) / n_samples
 
-    res = fit(loglik, start, y, kinds={k: "covariance" for k in names},
+    res = fit(loglik, start, None, kinds={k: "covariance" for k in names},
               learning_rate=args.learning_rate, max_iter=args.max_iter, rtol=args.rtol,
               print_every=max(1, args.max_iter // 20))
     fitted = {k: np.asarray(v).tolist() for k, v in res.params.items()}
