@@ -15,7 +15,7 @@ from jaxobs.design.nlpv_lmi import design_nlpv
 from jaxobs.estimators import nlpv as NL
 from jaxobs.estimators._batching.run import run_seeds_last
 from jaxobs.estimators.base import run, run_batched
-from jaxobs.simulate import paper_scenario, simulate
+from jaxobs.simulate import Scenario, paper_scenario, simulate
 from jaxobs.systems.two_link_arm import arm_nlpv
 
 
@@ -204,3 +204,23 @@ def test_seeds_last_with_missing_outputs_equals_per_seed(designs):
     plain = np.stack([np.asarray(run(obs, ys[s], tr.t, tr.u).x_hat) for s in range(3)])
     assert np.all(np.isfinite(plain))
     np.testing.assert_allclose(fast.x_hat, plain, rtol=0, atol=1e-10)
+
+
+def test_models_that_are_not_control_affine_are_refused(designs):
+    """A StateSpaceModel (here the arm's own vector field, a general model) in the embedding or
+    the scenario: the observer and the montecarlo entry refuse it in one line."""
+    from jaxobs.study.montecarlo import run_estimator_on_truth
+    from jaxobs.systems.model import StateSpaceModel
+
+    emb = arm_nlpv()
+    sysm = emb.system
+    general = StateSpaceModel(lambda x, u: sysm.vector_field(x, u), n_states=4,
+                              n_inputs=sysm.n_inputs, C=np.asarray(sysm.C))
+    with pytest.raises(JaxobsError, match="^embedding: the NLPV observer needs a control-affine "
+                                          "system .*got a StateSpaceModel$"):
+        NL.nlpv_observer(dataclasses.replace(emb, system=general), designs["bounded"],
+                         NL.nlpv_config(1e-3))
+    sc = Scenario(general, np.zeros(4), 1e-3, 0.01, "none")
+    with pytest.raises(JaxobsError, match="^nlpv: the NLPV observer needs a control-affine"):
+        run_estimator_on_truth("nlpv", sc, np.arange(11) * 1e-3, np.zeros((1, 11, 2)),
+                               design=designs["bounded"])
