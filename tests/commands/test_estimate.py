@@ -213,7 +213,9 @@ def test_estimate_skips_missing_samples(tmp_path, monkeypatch, capsys):
 def test_estimate_mhe_skips_missing_samples(tmp_path, monkeypatch, capsys):
     """`--estimator mhe` on a CSV with empty and nan cells (y = (sin angle, rate), rk4): the
     estimates on the MHE grid equal the per-seed ``make_mhe`` run (``base.run``, the mask from
-    the NaN) with the command's weights (the scenario's noise model, EKF arrival), 1e-10."""
+    the NaN) with the command's weights (the scenario's noise model, EKF arrival), 1e-10: the
+    batched runner (``run_mhe_batched`` with the mask) equals the per-seed estimator, and the
+    NaN between MHE samples (row 12) is never read."""
     import sys
 
     from jaxobs.estimators import run as run_one
@@ -248,7 +250,8 @@ def test_estimate_mhe_skips_missing_samples(tmp_path, monkeypatch, capsys):
 def test_estimate_nlpv_skips_missing_samples(tmp_path, capsys):
     """`--estimator nlpv` (the arm, a saved design) on a CSV with an empty cell and a nan row:
     the estimates equal the registry's run of the same design on y with NaN there (the
-    seeds-last observer with the mask: tests/estimators/test_nlpv.py), and the gaps matter."""
+    seeds-last observer with the mask; that the gaps are skipped right:
+    tests/estimators/test_nlpv.py)."""
     from jaxobs.design.io import save_design
     from jaxobs.simulate import paper_scenario
     from jaxobs.study.montecarlo import default_design
@@ -256,7 +259,6 @@ def test_estimate_nlpv_skips_missing_samples(tmp_path, capsys):
     sc = paper_scenario(t_final=0.02)
     tr = simulate(sc, 1)
     t, y = np.asarray(tr.t), np.array(tr.y[0])
-    full = y.copy()
     y[4, 0] = y[9] = np.nan
     cell = [["" if (k, j) == (4, 0) else "nan" if np.isnan(v) else repr(v) for j, v in
              enumerate(row)] for k, row in enumerate(y.tolist())]
@@ -270,10 +272,8 @@ def test_estimate_nlpv_skips_missing_samples(tmp_path, capsys):
     assert "3 missing output sample(s) skipped" in capsys.readouterr().out
     got = np.loadtxt(tmp_path / "x.csv", delimiter=",", skiprows=1)[:, 1:]
     _, want, _ = run_estimator_on_truth("nlpv", sc, t, y[None], design=design)
-    _, ungapped, _ = run_estimator_on_truth("nlpv", sc, t, full[None], design=design)
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, want[0], rtol=0, atol=1e-12)
-    assert np.abs(got[9:] - ungapped[0, 9:]).max() > 1e-6
 
 
 @pytest.mark.parametrize("text, flags, message", [

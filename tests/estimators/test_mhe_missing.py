@@ -1,6 +1,7 @@
 """MHE with missing outputs (NaN in y): every window's optimum equals scipy's least squares of
 the window cost with the missing residual rows removed, the arrival EKF skips the same outputs,
-the batched runner equals the per-seed estimator, and the implicit gradient stays right."""
+and the implicit gradient stays right. (The batched runner on gapped y equals the per-seed
+``make_mhe``: tests/commands/test_estimate.py::test_estimate_mhe_skips_missing_samples.)"""
 
 import jax
 import jax.numpy as jnp
@@ -8,17 +9,13 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from jaxobs.estimators import base
 from jaxobs.estimators.mhe import (
     MHEConfig,
     discretise,
-    make_mhe,
     mhe_init,
     mhe_sample_indices,
     mhe_step,
     next_window,
-    noise_model_config,
-    run_mhe_batched,
     window_objective,
 )
 from jaxobs.simulate import paper_scenario, simulate
@@ -30,7 +27,7 @@ GAPS = ((2, 1), (4, 0), (4, 1), (6, 0))  # (MHE sample, output): sample 4 has ne
 @pytest.fixture(scope="module")
 def gapped():
     sc = paper_scenario(dt=0.025, t_final=0.45)
-    tr = simulate(sc, 2)
+    tr = simulate(sc, 1)
     idx = mhe_sample_indices(tr.t, 0.05)
     y = np.array(tr.y[0, idx])
     for k, j in GAPS:
@@ -96,16 +93,29 @@ COST, GRAD, HESS = (jax.jit(f) for f in (_reference_cost, jax.grad(_reference_co
                                          jax.hessian(_reference_cost)))
 
 
+def _config(solver: str = "gauss-newton") -> MHEConfig:
+    return MHEConfig(mhe_dt=0.05, horizon=3, measurement_weight=WV, solver=solver, tol=1e-10,
+                     step_tol=0.0 if solver == "lbfgs" else 1e-12)
+
+
+@pytest.fixture(scope="module")
+def gauss_newton_run(gapped):
+    """``_sequence`` of the Gauss-Newton MHE (horizon 3) over the gapped y, run once."""
+    sc, tr, idx, y = gapped
+    return _sequence(_config(), sc.system, y, tr.u[idx])
+
+
 @pytest.mark.parametrize("solver", ["gauss-newton", "lbfgs"])
-def test_every_window_with_gaps_matches_scipy(gapped, solver):
+def test_every_window_with_gaps_matches_scipy(gapped, gauss_newton_run, solver):
     """Windows 0..8 (horizon 3: growing, then moving) over a gap of one output (samples 2, 6)
     and of a whole sample (4), with a correlated measurement weight: the optimum equals
     scipy's LM solution (polished by two Newton steps of the reference cost) to 1e-8, and the
-    window cost at it equals the reference |r|^2 to 1e-12."""
+    window cost at it equals the reference |r|^2 to 1e-12. The missing entries are fed as 7.0
+    (with the mask): read, they would move the optimum far from the reference."""
     sc, tr, idx, y = gapped
-    cfg = MHEConfig(mhe_dt=0.05, horizon=3, measurement_weight=WV, solver=solver, tol=1e-10,
-                    step_tol=0.0 if solver == "lbfgs" else 1e-12)
-    windows, z_warm, z_opt, x_hat, info, _ = _sequence(cfg, sc.system, y, tr.u[idx])
+    cfg = _config(solver)
+    windows, z_warm, z_opt, x_hat, info, _ = (
+        gauss_newton_run if solver == "gauss-newton" else _sequence(cfg, sc.system, y, tr.u[idx]))
     assert info.converged.all(), info
     L0 = np.linalg.cholesky(np.eye(4) * 100.0)
     Lw = np.linalg.cholesky(np.eye(4) * 200.0)
@@ -126,8 +136,7 @@ def test_every_window_with_gaps_matches_scipy(gapped, solver):
         np.testing.assert_allclose(x_hat[k], ref.reshape(-1, 4)[min(k, 3)], rtol=0, atol=1e-8)
         ours = float(window_objective(cfg, sc.system, jnp.asarray(z_opt[k]), window))
         assert ours == pytest.approx(float(COST(z_opt[k].ravel(), *args)), rel=1e-12)
-    full = _sequence(cfg, sc.system, np.array(tr.y[0, idx]), tr.u[idx])[3]
-    assert np.abs(full[4:] - x_hat[4:]).max() > 1e-3  # the gaps changed the estimates
+
 
 
 def test_arrival_ekf_skips_the_missing_outputs(gapped):
@@ -156,21 +165,7 @@ def test_arrival_ekf_skips_the_missing_outputs(gapped):
         np.testing.assert_allclose(P_a[k], P, rtol=1e-10, atol=1e-12, err_msg=f"window {k}")
 
 
-def test_batched_runner_with_gaps_equals_the_estimator(gapped):
-    """run_mhe_batched on y with NaN (two seeds, gaps in one) == make_mhe per seed on the
-    measurement grid (``base.run``: the mask from the NaN), 1e-10, noise-model weights with
-    the EKF arrival; a NaN between MHE samples is never read."""
-    sc, tr, idx, _ = gapped
-    ys = np.array(tr.y)
-    ys[0, idx[2], 1] = ys[0, idx[5]] = ys[0, idx[5] + 1, 0] = np.nan
-    cfg = noise_model_config(sc, 0.05, horizon=3)
-    fast = np.asarray(run_mhe_batched(cfg, sc.system, ys, tr.t, tr.u).x_hat)
-    per_seed = base.run_batched(make_mhe(sc.system, cfg, sc.dt), ys, tr.t, tr.u)
-    np.testing.assert_allclose(np.asarray(per_seed.x_hat)[:, idx], fast, rtol=0, atol=1e-10)
-    assert np.all(np.isfinite(fast))
-
-
-def test_implicit_gradient_with_gaps_matches_finite_differences(gapped):
+def test_implicit_gradient_with_gaps_matches_finite_differences(gapped, gauss_newton_run):
     """d x*/d(process weight, measurement weight, y_6) of the moving window of sample 6 (nodes 3..6:
     sample 4 missing, sample 6's first output; the weight per node through
     ``node_measurement_weights``, the window's own at p = 0) by
@@ -179,8 +174,7 @@ def test_implicit_gradient_with_gaps_matches_finite_differences(gapped):
     from jaxobs.estimators.mhe_optax import SolverSpec, solve_window
 
     sc, tr, idx, y = gapped
-    cfg = MHEConfig(mhe_dt=0.05, horizon=3, measurement_weight=WV)
-    windows, z_warm = _sequence(cfg, sc.system, y[:7], tr.u[idx[:7]])[:2]
+    windows, z_warm = gauss_newton_run[:2]
     window = jax.tree.map(lambda a: jnp.asarray(a[6]), windows)
     present = jnp.asarray(~np.isnan(y[3:7]), dtype=float)
     model = Model(discretise(sc.system, 0.05), np.asarray(sc.system.C))
