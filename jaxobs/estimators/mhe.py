@@ -559,7 +559,8 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
     Diagnostics: ``MHEDiagnostics`` per measurement sample; ``outputs=("window",)`` adds each
     step's window trajectory (N+1, n) (the smoothed estimates; N+1 n floats per step, so off
     by default). A NaN in y (``Observation.mask``) is a missing output: it drops out of every
-    window that holds its node and out of the arrival EKF (``next_window``).
+    window that holds its node and out of the arrival EKF (``next_window``). A run's ``t`` must
+    step by meas_dt (``base.check_times``: its model steps are built for it).
     """
     check_config(config, system)
     outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs)
@@ -592,7 +593,7 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
         return _EstState(mhe, st.tick + 1, x_hat, obs.u), StepOutput(x_hat, diag)
 
     return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe",
-                     accepts=("mask",))
+                     dt=float(meas_dt), accepts=("mask",))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -198,3 +198,19 @@ def test_implicit_gradient_with_gaps_matches_finite_differences(gapped, gauss_ne
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
     assert np.all(np.abs(fd[:, [0, 1, 3]]).max(axis=0) > 1e-4)  # they move the estimate
     assert np.all(jac[:, 2] == 0.0) and np.all(fd[:, 2] == 0.0)  # the missing y_6,0 does not
+
+
+@pytest.mark.parametrize("bad", ["reversed", "scaled"])
+def test_the_estimator_refuses_a_time_axis_it_is_not_built_for(gapped, bad):
+    """``make_mhe`` is built for meas_dt: reversed or rescaled t is refused in one line (before
+    this it was read as meas_dt steps whatever it said)."""
+    from jaxobs import JaxobsError
+    from jaxobs.estimators.base import run
+    from jaxobs.estimators.mhe import make_mhe
+
+    sc, tr, _, _ = gapped
+    t = np.asarray(tr.t)
+    t = t[::-1] if bad == "reversed" else 10 * t
+    why = "strictly increasing" if bad == "reversed" else "samples every dt = 0.025"
+    with pytest.raises(JaxobsError, match=f"^t: expected {why}"):
+        run(make_mhe(sc.system, MHEConfig(mhe_dt=0.05, horizon=3), sc.dt), tr.y[0], t, tr.u)
