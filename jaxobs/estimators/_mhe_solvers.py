@@ -226,14 +226,15 @@ class WindowData(NamedTuple):
     mask: Array
 
 
-def node_measurement_weights(weight, present):
+def node_measurement_weights(weight, present, R=None):
     """The per-node measurement weights (K, p, p) of a window whose outputs are missing where
     ``present`` (K, p) is 0.0: node i's weight is that of its present outputs alone,
-    M_i (M_i R M_i + I - M_i)^-1 M_i with R = weight^-1 and M_i = diag(present_i) (the present
-    rows' block of R inverted, the missing rows and columns zero: the measurement with those
-    rows removed, as in the Kalman update ``linalg.masked_rows``; for a diagonal weight, its
-    present rows and columns)."""
-    R = jnp.linalg.inv(weight)
+    M_i (M_i R_i M_i + I - M_i)^-1 M_i with M_i = diag(present_i) and R_i the node's
+    measurement covariance, ``R`` (K, p, p) or weight^-1 for every node (the present rows'
+    block of R_i inverted, the missing rows and columns zero: the measurement with those rows
+    removed, as in the Kalman update ``linalg.masked_rows``; for a diagonal weight, its present
+    rows and columns)."""
+    R = jnp.linalg.inv(weight) if R is None else R
     m = present[:, :, None] * present[:, None, :]
     inner = m * R + jax.vmap(jnp.diag)(1.0 - present)
     return m * jnp.linalg.inv(0.5 * (inner + tr(inner)))

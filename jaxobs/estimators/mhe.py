@@ -235,9 +235,10 @@ class MHEState(NamedTuple):
     arrival EKF's mean x_a (n,) and covariance P (n, n) at the window's first node (used by
     arrival "ekf"; else left at x0_hat, prior_weight^-1), the model at z's nodes
     (``NodeModel``, the Gauss-Newton solver's last evaluation: the next window's first
-    linearization reuses it, ``warm_nodes``; None for the L-BFGS solvers), and ``present``
-    (K, p): 1.0 where the window's output was measured, 0.0 where it is missing (carried for
-    a run that may have missing outputs, ``mhe_init(..., missing=True)``; else None)."""
+    linearization reuses it, ``warm_nodes``; None for the L-BFGS solvers), ``present``
+    (K, p): 1.0 where the window's output was measured, 0.0 where it is missing, and ``R``
+    (K, p, p) the nodes' measurement covariances (Wv^-1, or a run's per-sample R); both carried
+    for a run with per-sample extras, ``mhe_init(..., missing=True)``, else None."""
 
     z: Array
     window: WindowData
@@ -247,6 +248,7 @@ class MHEState(NamedTuple):
     P: Array
     nodes: NodeModel | None = None
     present: Array | None = None
+    R: Array | None = None
 
 
 class MHEDiagnostics(NamedTuple):
@@ -370,8 +372,8 @@ def mhe_sample_indices(t, mhe_dt: float) -> np.ndarray:
 
 def mhe_init(config: MHEConfig, system, x0_hat, missing: bool = False) -> MHEState:
     """The state before the first sample: z the model's free run from x0_hat (u = 0).
-    ``missing``: the run's samples may have missing outputs (``mhe_step``'s ``mask_k``): the
-    state carries which were measured (``MHEState.present``)."""
+    ``missing``: the run's samples may have missing outputs or their own R (``mhe_step``'s
+    ``mask_k``, ``R_k``): the state carries them (``MHEState.present``, ``MHEState.R``)."""
     n, p, s = system.n_states, system.n_outputs, system.n_inputs
     K = config.horizon + 1
     F = mhe_model(system, config).transition
@@ -393,52 +395,63 @@ def mhe_init(config: MHEConfig, system, x0_hat, missing: bool = False) -> MHESta
     P0 = jnp.linalg.inv(window.prior_weight)
     nodes = (model_at_nodes(mhe_model(system, config), z, window.u, seeds_last=False)
              if config.solver == "gauss-newton" else None)
-    present = None
+    present = R = None
     if missing:  # the per-node weights of next_window's windows (all measured so far)
         present = jnp.ones((K, p))
+        R = jnp.broadcast_to(jnp.linalg.inv(window.measurement_weight), (K, p, p))
         window = window._replace(measurement_weight=jnp.broadcast_to(
             window.measurement_weight, (K, p, p)))
-    return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0, nodes, present)
+    return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0, nodes, present,
+                    R)
 
 
 def _arrival_ekf(config: MHEConfig, system, state: MHEState, missing: bool = False):
     """The arrival EKF's step over the leaving node: update with its measurement (the model's
     output, ``updates.measurement_update``: linear or extended; ``missing``: skipping the
-    outputs missing there, ``state.present[0]``), predict through F."""
+    outputs missing there, ``state.present[0]``, with its covariance ``state.R[0]``), predict
+    through F."""
     n, p = system.n_states, system.n_outputs
     F = mhe_model(system, config).transition
     u0, y0 = state.window.u[0], state.window.y[0]
     Q = jnp.linalg.inv(_weight_matrix(config.process_weight, n))
     R = jnp.linalg.inv(_weight_matrix(config.measurement_weight, p))
-    mask = state.present[0] > 0.5 if missing else None
-    x, P = measurement_update(system, R)(state.x_a, state.P, y0, u0, mask=mask)[:2]
+    mask, R_0 = (state.present[0] > 0.5, state.R[0]) if missing else (None, None)
+    x, P = measurement_update(system, R)(state.x_a, state.P, y0, u0, R_k=R_0, mask=mask)[:2]
     A = jax.jacfwd(F)(x, u0)
     x = F(x, u0)
     P = A @ P @ A.T + Q
     return x, 0.5 * (P + P.T)
 
 
-def next_present(config: MHEConfig, state: MHEState, mask_k):
-    """The next window's ``MHEState.present`` (K, p) with the new sample's ``mask_k`` (p,)
-    (True: measured) in its slot; ``state.present`` as it is when ``mask_k`` is None."""
-    if mask_k is None:
-        return state.present
+def next_extras(config: MHEConfig, state: MHEState, mask_k, R_k):
+    """The next window's (``MHEState.present`` (K, p), ``MHEState.R`` (K, p, p)) with the new
+    sample's ``mask_k`` (p,) (True: measured; None: all) and ``R_k`` (p, p) (None: Wv^-1) in
+    its slot; the state's as they are when both are None."""
+    if mask_k is None and R_k is None:
+        return state.present, state.R
     if state.present is None:
-        raise JaxobsError("mask_k: a sample with a mask needs a state that carries the "
-                          "outputs' presence; expected mhe_init(..., missing=True)")
+        raise JaxobsError("mask_k, R_k: a sample with a mask or its own R needs a state that "
+                          "carries them; expected mhe_init(..., missing=True)")
     N, k = config.horizon, state.count
-    m = jnp.asarray(mask_k).astype(jnp.float64)
-    fi = state.present.at[jnp.minimum(k, N)].set(m)
-    mw = jnp.concatenate([state.present[1:], m[None]], axis=0)
-    return jnp.where(k <= N, fi, mw)
+    p = state.present.shape[-1]
+    m = jnp.ones(p) if mask_k is None else jnp.asarray(mask_k).astype(jnp.float64)
+    R = (jnp.linalg.inv(_weight_matrix(config.measurement_weight, p)) if R_k is None
+         else jnp.asarray(R_k, dtype=jnp.float64))
+
+    def slot_in(old, new):
+        fi = old.at[jnp.minimum(k, N)].set(new)
+        return jnp.where(k <= N, fi, jnp.concatenate([old[1:], new[None]], axis=0))
+
+    return slot_in(state.present, m), slot_in(state.R, R)
 
 
-def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None):
+def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None, R_k=None):
     """The next sample's window (WindowData), warm start z (N+1, n), arrival EKF (x_a, P).
-    ``mask_k`` (p,) bool, False where y_k's output is missing (its entry of y_k then ignored):
-    the window's measurement weight is per node, the missing rows and columns zero
-    (``node_measurement_weights``), and the arrival EKF skips them. None: every output
-    measured (the shared weight, the run traced as without masks)."""
+    ``mask_k`` (p,) bool, False where y_k's output is missing (its entry of y_k then ignored),
+    ``R_k`` (p, p) y_k's measurement covariance: the window's measurement weight is per node,
+    (R_i[P, P])^-1 in the present rows P, zero elsewhere (``node_measurement_weights``), and
+    the arrival EKF updates with the same rows and R. Both None: every output measured with
+    Wv (the shared weight, the run traced as without extras)."""
     n, p = system.n_states, system.n_outputs
     N = config.horizon
     K = N + 1
@@ -463,7 +476,7 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=Non
         return jnp.where(full, a, b)
 
     if config.arrival == "ekf":
-        x_a, P = _arrival_ekf(config, system, state, mask_k is not None)
+        x_a, P = _arrival_ekf(config, system, state, state.present is not None)
         x_a, P = pick(state.x_a, x_a), pick(state.P, P)
         arrival = x_a
         W_arrival = jnp.linalg.inv(P)
@@ -472,8 +485,8 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=Non
         x_a, P = state.x_a, state.P
         W_arrival = _weight_matrix(config.arrival_weight, n)
     Wv = _weight_matrix(config.measurement_weight, p)
-    if mask_k is not None:
-        Wv = node_measurement_weights(Wv, next_present(config, state, mask_k))
+    if mask_k is not None or R_k is not None:
+        Wv = node_measurement_weights(Wv, *next_extras(config, state, mask_k, R_k))
     window = WindowData(
         x_bar=pick(state.x_bar0, arrival),
         prior_weight=pick(_weight_matrix(config.prior_weight, n), W_arrival),
@@ -517,21 +530,21 @@ def warm_nodes(model: Model, state: MHEState, z0, window: WindowData) -> NodeMod
     return nodes._replace(hz=base.hz.at[slot].set(h), H=base.H.at[slot].set(H))
 
 
-def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None):
+def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None, R_k=None):
     """Consume the MHE sample (y_k (p,), u_k (s,)): (new state, x_hat (n,), SolveInfo).
-    ``mask_k`` (p,) bool: False where y_k's output is missing (``next_window``; the state from
-    ``mhe_init(..., missing=True)``)."""
-    window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k, mask_k)
+    ``mask_k`` (p,) bool: False where y_k's output is missing; ``R_k`` (p, p) its covariance
+    (``next_window``; the state from ``mhe_init(..., missing=True)``)."""
+    window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k, mask_k, R_k)
     model = mhe_model(system, config)
     nodes0 = None if state.nodes is None else warm_nodes(model, state, z0, window)
     z, info, nodes = solve_window_warm(model, _spec(config), z0, window, nodes0)
     x_hat = z[jnp.minimum(state.count, config.horizon)]
-    present = next_present(config, state, mask_k)
+    present, R = next_extras(config, state, mask_k, R_k)
     kept = window
-    if present is not None and mask_k is None:  # a state with presence keeps per-node weights
+    if present is not None and window.measurement_weight.ndim == 2:  # kept per node
         Wv = window.measurement_weight
         kept = window._replace(measurement_weight=jnp.broadcast_to(Wv, (z.shape[0], *Wv.shape)))
-    return (MHEState(z, kept, state.count + 1, state.x_bar0, x_a, P, nodes, present), x_hat,
+    return (MHEState(z, kept, state.count + 1, state.x_bar0, x_a, P, nodes, present, R), x_hat,
             info)
 
 
@@ -559,8 +572,10 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
     Diagnostics: ``MHEDiagnostics`` per measurement sample; ``outputs=("window",)`` adds each
     step's window trajectory (N+1, n) (the smoothed estimates; N+1 n floats per step, so off
     by default). A NaN in y (``Observation.mask``) is a missing output: it drops out of every
-    window that holds its node and out of the arrival EKF (``next_window``). A run's ``t`` must
-    step by meas_dt (``base.check_times``: its model steps are built for it).
+    window that holds its node and out of the arrival EKF (``next_window``); a per-sample ``R``
+    (N+1, p, p) of ``base.run`` weights each node by its own R^-1 (the MHE samples' R; those of
+    the samples between them are not read). A run's ``t`` must step by meas_dt
+    (``base.check_times``: its model steps are built for it).
     """
     check_config(config, system)
     outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs)
@@ -577,7 +592,7 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
                          jnp.asarray(0, jnp.int32), x0_hat, jnp.zeros(system.n_inputs))
 
     def solve(st: _EstState, obs: Observation):
-        mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u, obs.mask)
+        mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u, obs.mask, obs.R)
         return mhe, x_hat, MHEDiagnostics(info.iterations, info.cost, info.grad_norm,
                                           info.converged, jnp.asarray(True),
                                           mhe.z if keep_window else None)
@@ -593,7 +608,7 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
         return _EstState(mhe, st.tick + 1, x_hat, obs.u), StepOutput(x_hat, diag)
 
     return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe",
-                     dt=float(meas_dt), accepts=("mask",))
+                     dt=float(meas_dt), accepts=("mask", "R"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -633,16 +648,18 @@ class _ByIdentity:
 
 
 @functools.partial(jax.jit, static_argnames=("system_box",))
-def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None):
+def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None, R=None):
     system = system_box.obj
-    missing = mask is not None
+    missing = mask is not None or R is not None
+    if missing and mask is None:
+        mask = jnp.ones(y.shape, dtype=bool)
 
     def one(yy, x00, mm=None):
         def body(st, inp):
             st, x_hat, info = mhe_step(config, system, st, *inp)
             return st, (x_hat, info)
 
-        data = (yy, u, mm) if missing else (yy, u)
+        data = (yy, u, mm, R) if missing else (yy, u)
         _, (xs, infos) = jax.lax.scan(body, mhe_init(config, system, x00, missing), data)
         return xs, infos
 
@@ -660,6 +677,7 @@ def run_mhe_batched(
     u=None,
     x0_hat=None,
     mask=None,
+    R=None,
 ) -> EstimateResult:
     """Run the MHE for a batch of seeds on the MHE grid.
 
@@ -667,7 +685,9 @@ def run_mhe_batched(
     (S, n) (default zero). The MHE sees samples ``mhe_sample_indices(t, config.mhe_dt)``
     (M+1 of them) and returns x_hat (S, M+1, n) with ``MHEDiagnostics`` (S, M+1) per step.
     Missing outputs: ``mask`` (S, N+1, p) bool, False where y's entry is missing, or a NaN in
-    a concrete y (``make_mhe``); None with no NaN: the run traced without masks.
+    a concrete y (``make_mhe``); None with no NaN: the run traced without masks. ``R``
+    (N+1, p, p): a measurement covariance per sample (shared by the seeds), node weights
+    R_k^-1 (``next_window``); its MHE samples' entries are read.
     Seeds run ``SEED_CHUNK`` at a time (vmap within, lax.map across chunks).
     Differentiable w.r.t. the weights in ``config`` (and y, x0_hat).
     """
@@ -700,7 +720,16 @@ def run_mhe_batched(
     else:
         y = jnp.asarray(y, dtype=jnp.float64)[:, idx]
     u = jnp.asarray(u, dtype=jnp.float64)[idx]
-    return _run_core(config, _ByIdentity(system), y, u, x0_hat, mask)
+    if R is not None:
+        check_shape("R", R, (t.shape[0], p, p))
+        if _is_concrete(R):
+            low = np.linalg.eigvalsh(0.5 * (np.asarray(R) + np.swapaxes(np.asarray(R), 1, 2)))
+            if np.any(low.min(axis=1) <= 0):
+                k = int(np.argmax(low.min(axis=1) <= 0))
+                raise JaxobsError(f"R: expected positive definite matrices, got R[{k}] with "
+                                  f"eigenvalue {low[k].min()!r}")
+        R = jnp.asarray(R, dtype=jnp.float64)[idx]
+    return _run_core(config, _ByIdentity(system), y, u, x0_hat, mask, R)
 
 
 def noise_model_config(scenario, mhe_dt: float, **kw) -> MHEConfig:

@@ -16,12 +16,15 @@ from jaxobs.estimators.mhe import (
     mhe_sample_indices,
     mhe_step,
     next_window,
+    run_mhe_batched,
     window_objective,
 )
 from jaxobs.simulate import paper_scenario, simulate
 
 WV = np.array([[10.0, 3.0], [3.0, 5.0]])  # correlated: removing a row is not zeroing it
 GAPS = ((2, 1), (4, 0), (4, 1), (6, 0))  # (MHE sample, output): sample 4 has neither
+# a measurement covariance per MHE sample (time-varying R), correlated as Wv^-1
+RS = np.linalg.inv(WV)[None] * (1.0 + 0.6 * np.sin(np.arange(10)))[:, None, None]
 
 
 @pytest.fixture(scope="module")
@@ -35,36 +38,37 @@ def gapped():
     return sc, tr, idx, y
 
 
-def _sequence(cfg, system, y, u):
+def _sequence(cfg, system, y, u, R=None):
     """Each MHE sample's window, warm start, optimum, estimate and arrival EKF (x_a, P) over
-    y (M, p) with NaN, run by ``mhe_step`` with the mask."""
+    y (M, p) with NaN, run by ``mhe_step`` with the mask (and R (M, p, p) per sample)."""
     mask = ~np.isnan(y)
 
     @jax.jit
     def scan(y, u, mask):
         def body(st, inp):
+            inp = (*inp, None) if R is None else inp
             window, z_warm, arrival = next_window(cfg, system, st, *inp)
             st, x_hat, info = mhe_step(cfg, system, st, *inp)
             return st, (window, z_warm, st.z, x_hat, info, arrival)
 
-        return jax.lax.scan(body, mhe_init(cfg, system, jnp.zeros(4), missing=True),
-                            (y, u, mask))[1]
+        data = (y, u, mask) if R is None else (y, u, mask, jnp.asarray(R))
+        return jax.lax.scan(body, mhe_init(cfg, system, jnp.zeros(4), missing=True), data)[1]
 
     return jax.tree.map(np.asarray, scan(jnp.asarray(np.nan_to_num(y, nan=7.0)), u, mask))
 
 
-def _present_whitening(cfg, y, k):
+def _present_whitening(cfg, y, k, Rs=None):
     """Per node of MHE sample k's window: the whitening of its present outputs, (K, p, p) with
-    Lv_i Lv_i^T = (R[P, P])^-1 in the present rows P (R = Wv^-1), zero elsewhere (built
-    here in numpy from the gap pattern, not from the window)."""
+    Lv_i Lv_i^T = (R_j[P, P])^-1 in the present rows P (R_j = Rs[j], the node's sample j, or
+    Wv^-1), zero elsewhere (built here in numpy from the gap pattern, not from the window)."""
     N, p = cfg.horizon, WV.shape[0]
-    R = np.linalg.inv(WV)
     out = np.zeros((N + 1, p, p))
     for i in range(N + 1):
         j = i if k <= N else k - N + i
         if j > k:
             continue  # a node without a measurement yet (full information)
         P = np.flatnonzero(~np.isnan(y[j]))
+        R = np.linalg.inv(WV) if Rs is None else Rs[j]
         if P.size:
             out[i][np.ix_(P, P)] = np.linalg.cholesky(np.linalg.inv(R[np.ix_(P, P)]))
     return out
@@ -105,17 +109,29 @@ def gauss_newton_run(gapped):
     return _sequence(_config(), sc.system, y, tr.u[idx])
 
 
-@pytest.mark.parametrize("solver", ["gauss-newton", "lbfgs"])
-def test_every_window_with_gaps_matches_scipy(gapped, gauss_newton_run, solver):
-    """Windows 0..8 (horizon 3: growing, then moving) over a gap of one output (samples 2, 6)
-    and of a whole sample (4), with a correlated measurement weight: the optimum equals
+@pytest.fixture(scope="module")
+def per_sample_R_run(gapped):
+    """``_sequence`` of the Gauss-Newton MHE with the per-sample R ``RS``, run once."""
+    sc, tr, idx, y = gapped
+    return _sequence(_config(), sc.system, y, tr.u[idx], RS)
+
+
+@pytest.mark.parametrize("solver, per_sample_R", [("gauss-newton", False), ("lbfgs", False),
+                                                  ("gauss-newton", True)])
+def test_every_window_with_gaps_matches_scipy(gapped, gauss_newton_run, per_sample_R_run, solver,
+                                              per_sample_R):
+    """Windows 0..9 (horizon 3: growing, then moving) over a gap of one output (samples 2, 6)
+    and of a whole sample (4), with a correlated measurement weight, or a time-varying
+    correlated R per sample (each node weighted by its own R_j^-1): the optimum equals
     scipy's LM solution (polished by two Newton steps of the reference cost) to 1e-8, and the
     window cost at it equals the reference |r|^2 to 1e-12. The missing entries are fed as 7.0
     (with the mask): read, they would move the optimum far from the reference."""
     sc, tr, idx, y = gapped
     cfg = _config(solver)
+    Rs = RS if per_sample_R else None
     windows, z_warm, z_opt, x_hat, info, _ = (
-        gauss_newton_run if solver == "gauss-newton" else _sequence(cfg, sc.system, y, tr.u[idx]))
+        per_sample_R_run if per_sample_R else gauss_newton_run if solver == "gauss-newton"
+        else _sequence(cfg, sc.system, y, tr.u[idx]))
     assert info.converged.all(), info
     L0 = np.linalg.cholesky(np.eye(4) * 100.0)
     Lw = np.linalg.cholesky(np.eye(4) * 200.0)
@@ -123,7 +139,7 @@ def test_every_window_with_gaps_matches_scipy(gapped, gauss_newton_run, solver):
         window = jax.tree.map(lambda a, k=k: jnp.asarray(a[k]), windows)
         L0k = np.eye(4) if k <= cfg.horizon else L0  # full information: l0 = I
         args = (window, jnp.asarray(L0k), jnp.asarray(Lw),
-                jnp.asarray(_present_whitening(cfg, y, k)))
+                jnp.asarray(_present_whitening(cfg, y, k, Rs)))
         sol = least_squares(lambda v, args=args: np.asarray(RES(v, *args)), z_warm[k].ravel(),
                             jac=lambda v, args=args: np.asarray(JAC(v, *args)), method="lm",
                             x_scale="jac", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=2000)
@@ -139,13 +155,16 @@ def test_every_window_with_gaps_matches_scipy(gapped, gauss_newton_run, solver):
 
 
 
-def test_arrival_ekf_skips_the_missing_outputs(gapped):
+@pytest.mark.parametrize("per_sample_R", [False, True])
+def test_arrival_ekf_skips_the_missing_outputs(gapped, per_sample_R):
     """arrival "ekf", horizon 1: the arrival EKF's (x_a, P) of each moving window equals a
     numpy EKF over the leaving samples with the missing rows removed (C, y, R = Wv^-1 rows),
-    1e-10; it passes samples 2 (one output), 4 (none) and 6 (one output)."""
+    1e-10; it passes samples 2 (one output), 4 (none) and 6 (one output). With a per-sample
+    R, each update uses the leaving sample's R_j."""
     sc, tr, idx, y = gapped
     cfg = MHEConfig(mhe_dt=0.05, horizon=1, measurement_weight=WV, arrival="ekf", tol=1e-12)
-    _, _, _, _, _, (x_a, P_a) = _sequence(cfg, sc.system, y, tr.u[idx])
+    Rs = RS if per_sample_R else None
+    _, _, _, _, _, (x_a, P_a) = _sequence(cfg, sc.system, y, tr.u[idx], Rs)
     F = discretise(sc.system, 0.05)
     dF = jax.jacfwd(F)
     C, R, Q = np.asarray(sc.system.C), np.linalg.inv(WV), np.eye(4) / 200.0
@@ -154,7 +173,8 @@ def test_arrival_ekf_skips_the_missing_outputs(gapped):
         j = k - 2
         rows = np.flatnonzero(~np.isnan(y[j]))
         if rows.size:
-            Cj, Rj = C[rows], R[np.ix_(rows, rows)]
+            Cj = C[rows]
+            Rj = (R if Rs is None else Rs[j])[np.ix_(rows, rows)]
             K = P @ Cj.T @ np.linalg.inv(Cj @ P @ Cj.T + Rj)
             x = x + K @ (y[j, rows] - Cj @ x)
             P = (np.eye(4) - K @ Cj) @ P
@@ -214,3 +234,22 @@ def test_the_estimator_refuses_a_time_axis_it_is_not_built_for(gapped, bad):
     why = "strictly increasing" if bad == "reversed" else "samples every dt = 0.025"
     with pytest.raises(JaxobsError, match=f"^t: expected {why}"):
         run(make_mhe(sc.system, MHEConfig(mhe_dt=0.05, horizon=3), sc.dt), tr.y[0], t, tr.u)
+
+
+def test_the_estimator_takes_per_sample_R_and_gaps(gapped, per_sample_R_run):
+    """``make_mhe`` through ``base.run`` on the measurement grid (every 2nd sample an MHE one)
+    with NaN at the gaps and ``R=`` (N+1, p, p): its estimates at the MHE samples equal the
+    ``mhe_step`` scan given the MHE samples' R (1e-10); the R between them is never read."""
+    from jaxobs.estimators.base import run
+    from jaxobs.estimators.mhe import make_mhe
+
+    sc, tr, idx, y = gapped
+    y_meas = np.array(tr.y[0])
+    y_meas[idx] = y
+    R = np.broadcast_to(5.0 * np.eye(2), (y_meas.shape[0], 2, 2)).copy()
+    R[idx] = RS
+    got = np.asarray(run(make_mhe(sc.system, _config(), sc.dt), y_meas, tr.t, tr.u,
+                         R=R).x_hat)[idx]
+    np.testing.assert_allclose(got, per_sample_R_run[3], rtol=0, atol=1e-10)
+    with pytest.raises(Exception, match="^R: expected positive definite"):
+        run_mhe_batched(_config(), sc.system, y_meas[None], tr.t, tr.u, R=-R)
