@@ -236,9 +236,11 @@ class MHEState(NamedTuple):
     arrival "ekf"; else left at x0_hat, prior_weight^-1), the model at z's nodes
     (``NodeModel``, the Gauss-Newton solver's last evaluation: the next window's first
     linearization reuses it, ``warm_nodes``; None for the L-BFGS solvers), ``present``
-    (K, p): 1.0 where the window's output was measured, 0.0 where it is missing, and ``R``
-    (K, p, p) the nodes' measurement covariances (Wv^-1, or a run's per-sample R); both carried
-    for a run with per-sample extras, ``mhe_init(..., missing=True)``, else None."""
+    (K, p): 1.0 where the window's output was measured, 0.0 where it is missing, ``R``
+    (K, p, p) the nodes' measurement covariances (Wv^-1, or a run's per-sample R) and ``Q``
+    (K, n, n) the process covariances of the steps from the nodes (Ww^-1, or a run's
+    per-sample Q); carried for a run with per-sample extras, ``mhe_init(..., missing=True)``,
+    else None."""
 
     z: Array
     window: WindowData
@@ -249,6 +251,7 @@ class MHEState(NamedTuple):
     nodes: NodeModel | None = None
     present: Array | None = None
     R: Array | None = None
+    Q: Array | None = None
 
 
 class MHEDiagnostics(NamedTuple):
@@ -372,8 +375,9 @@ def mhe_sample_indices(t, mhe_dt: float) -> np.ndarray:
 
 def mhe_init(config: MHEConfig, system, x0_hat, missing: bool = False) -> MHEState:
     """The state before the first sample: z the model's free run from x0_hat (u = 0).
-    ``missing``: the run's samples may have missing outputs or their own R (``mhe_step``'s
-    ``mask_k``, ``R_k``): the state carries them (``MHEState.present``, ``MHEState.R``)."""
+    ``missing``: the run's samples may have missing outputs or their own R, Q (``mhe_step``'s
+    ``mask_k``, ``R_k``, ``Q_k``): the state carries them (``MHEState.present``, ``.R``,
+    ``.Q``)."""
     n, p, s = system.n_states, system.n_outputs, system.n_inputs
     K = config.horizon + 1
     F = mhe_model(system, config).transition
@@ -395,27 +399,39 @@ def mhe_init(config: MHEConfig, system, x0_hat, missing: bool = False) -> MHESta
     P0 = jnp.linalg.inv(window.prior_weight)
     nodes = (model_at_nodes(mhe_model(system, config), z, window.u, seeds_last=False)
              if config.solver == "gauss-newton" else None)
-    present = R = None
+    present = R = Q = None
     if missing:  # the per-node weights of next_window's windows (all measured so far)
         present = jnp.ones((K, p))
         R = jnp.broadcast_to(jnp.linalg.inv(window.measurement_weight), (K, p, p))
-        window = window._replace(measurement_weight=jnp.broadcast_to(
-            window.measurement_weight, (K, p, p)))
+        Q = jnp.broadcast_to(jnp.linalg.inv(window.process_weight), (K, n, n))
+        window = per_node_weights(window)
     return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0, nodes, present,
-                    R)
+                    R, Q)
+
+
+def per_node_weights(window: WindowData) -> WindowData:
+    """``window`` with its shared measurement and process weights broadcast to one per node
+    (K, p, p) and one per interval (K-1, n, n), as a state with per-sample extras carries
+    them (weights already per node stay)."""
+    K = window.y.shape[0]
+    Wv, Ww = window.measurement_weight, window.process_weight
+    return window._replace(
+        measurement_weight=Wv if Wv.ndim == 3 else jnp.broadcast_to(Wv, (K, *Wv.shape)),
+        process_weight=Ww if Ww.ndim == 3 else jnp.broadcast_to(Ww, (K - 1, *Ww.shape)))
 
 
 def _arrival_ekf(config: MHEConfig, system, state: MHEState, missing: bool = False):
     """The arrival EKF's step over the leaving node: update with its measurement (the model's
     output, ``updates.measurement_update``: linear or extended; ``missing``: skipping the
     outputs missing there, ``state.present[0]``, with its covariance ``state.R[0]``), predict
-    through F."""
+    through F (with ``state.Q[0]`` then)."""
     n, p = system.n_states, system.n_outputs
     F = mhe_model(system, config).transition
     u0, y0 = state.window.u[0], state.window.y[0]
     Q = jnp.linalg.inv(_weight_matrix(config.process_weight, n))
     R = jnp.linalg.inv(_weight_matrix(config.measurement_weight, p))
     mask, R_0 = (state.present[0] > 0.5, state.R[0]) if missing else (None, None)
+    Q = state.Q[0] if missing else Q
     x, P = measurement_update(system, R)(state.x_a, state.P, y0, u0, R_k=R_0, mask=mask)[:2]
     A = jax.jacfwd(F)(x, u0)
     x = F(x, u0)
@@ -423,35 +439,41 @@ def _arrival_ekf(config: MHEConfig, system, state: MHEState, missing: bool = Fal
     return x, 0.5 * (P + P.T)
 
 
-def next_extras(config: MHEConfig, state: MHEState, mask_k, R_k):
-    """The next window's (``MHEState.present`` (K, p), ``MHEState.R`` (K, p, p)) with the new
-    sample's ``mask_k`` (p,) (True: measured; None: all) and ``R_k`` (p, p) (None: Wv^-1) in
-    its slot; the state's as they are when both are None."""
-    if mask_k is None and R_k is None:
-        return state.present, state.R
+def next_extras(config: MHEConfig, state: MHEState, mask_k, R_k, Q_k=None):
+    """The next window's (``MHEState.present`` (K, p), ``.R`` (K, p, p), ``.Q`` (K, n, n))
+    with the new sample's ``mask_k`` (p,) (True: measured; None: all), ``R_k`` (p, p) (None:
+    Wv^-1) and ``Q_k`` (n, n) (None: Ww^-1) in its slot; the state's as they are when all
+    are None."""
+    if mask_k is None and R_k is None and Q_k is None:
+        return state.present, state.R, state.Q
     if state.present is None:
-        raise JaxobsError("mask_k, R_k: a sample with a mask or its own R needs a state that "
-                          "carries them; expected mhe_init(..., missing=True)")
+        raise JaxobsError("mask_k, R_k, Q_k: a sample with a mask or its own R or Q needs a "
+                          "state that carries them; expected mhe_init(..., missing=True)")
     N, k = config.horizon, state.count
-    p = state.present.shape[-1]
+    p, n = state.present.shape[-1], state.Q.shape[-1]
     m = jnp.ones(p) if mask_k is None else jnp.asarray(mask_k).astype(jnp.float64)
     R = (jnp.linalg.inv(_weight_matrix(config.measurement_weight, p)) if R_k is None
          else jnp.asarray(R_k, dtype=jnp.float64))
+    Q = (jnp.linalg.inv(_weight_matrix(config.process_weight, n)) if Q_k is None
+         else jnp.asarray(Q_k, dtype=jnp.float64))
 
     def slot_in(old, new):
         fi = old.at[jnp.minimum(k, N)].set(new)
         return jnp.where(k <= N, fi, jnp.concatenate([old[1:], new[None]], axis=0))
 
-    return slot_in(state.present, m), slot_in(state.R, R)
+    return slot_in(state.present, m), slot_in(state.R, R), slot_in(state.Q, Q)
 
 
-def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None, R_k=None):
+def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None, R_k=None,
+                Q_k=None):
     """The next sample's window (WindowData), warm start z (N+1, n), arrival EKF (x_a, P).
     ``mask_k`` (p,) bool, False where y_k's output is missing (its entry of y_k then ignored),
     ``R_k`` (p, p) y_k's measurement covariance: the window's measurement weight is per node,
     (R_i[P, P])^-1 in the present rows P, zero elsewhere (``node_measurement_weights``), and
-    the arrival EKF updates with the same rows and R. Both None: every output measured with
-    Wv (the shared weight, the run traced as without extras)."""
+    the arrival EKF updates with the same rows and R. ``Q_k`` (n, n): the process covariance
+    of the step from y_k's sample, interval i weighted by Q_j^-1 of its first node's sample j
+    (one weight per interval, (K-1, n, n)). All None: every output measured, Wv and Ww shared
+    (the run traced as without extras)."""
     n, p = system.n_states, system.n_outputs
     N = config.horizon
     K = N + 1
@@ -485,12 +507,17 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=Non
         x_a, P = state.x_a, state.P
         W_arrival = _weight_matrix(config.arrival_weight, n)
     Wv = _weight_matrix(config.measurement_weight, p)
-    if mask_k is not None or R_k is not None:
-        Wv = node_measurement_weights(Wv, *next_extras(config, state, mask_k, R_k))
+    Ww = _weight_matrix(config.process_weight, n)
+    if mask_k is not None or R_k is not None or Q_k is not None:
+        present, R_nodes, Q_nodes = next_extras(config, state, mask_k, R_k, Q_k)
+        Wv = node_measurement_weights(Wv, present, R_nodes)
+        if Q_k is not None:
+            Ww = jnp.linalg.inv(Q_nodes[:-1])
+            Ww = 0.5 * (Ww + jnp.swapaxes(Ww, -1, -2))
     window = WindowData(
         x_bar=pick(state.x_bar0, arrival),
         prior_weight=pick(_weight_matrix(config.prior_weight, n), W_arrival),
-        process_weight=_weight_matrix(config.process_weight, n),
+        process_weight=Ww,
         measurement_weight=Wv,
         y=pick(y_fi, y_mw),
         u=pick(u_fi, u_mw),
@@ -530,22 +557,21 @@ def warm_nodes(model: Model, state: MHEState, z0, window: WindowData) -> NodeMod
     return nodes._replace(hz=base.hz.at[slot].set(h), H=base.H.at[slot].set(H))
 
 
-def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None, R_k=None):
+def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None, R_k=None,
+             Q_k=None):
     """Consume the MHE sample (y_k (p,), u_k (s,)): (new state, x_hat (n,), SolveInfo).
-    ``mask_k`` (p,) bool: False where y_k's output is missing; ``R_k`` (p, p) its covariance
-    (``next_window``; the state from ``mhe_init(..., missing=True)``)."""
-    window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k, mask_k, R_k)
+    ``mask_k`` (p,) bool: False where y_k's output is missing; ``R_k`` (p, p) its covariance,
+    ``Q_k`` (n, n) that of the step from it (``next_window``; the state from
+    ``mhe_init(..., missing=True)``)."""
+    window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k, mask_k, R_k, Q_k)
     model = mhe_model(system, config)
     nodes0 = None if state.nodes is None else warm_nodes(model, state, z0, window)
     z, info, nodes = solve_window_warm(model, _spec(config), z0, window, nodes0)
     x_hat = z[jnp.minimum(state.count, config.horizon)]
-    present, R = next_extras(config, state, mask_k, R_k)
-    kept = window
-    if present is not None and window.measurement_weight.ndim == 2:  # kept per node
-        Wv = window.measurement_weight
-        kept = window._replace(measurement_weight=jnp.broadcast_to(Wv, (z.shape[0], *Wv.shape)))
-    return (MHEState(z, kept, state.count + 1, state.x_bar0, x_a, P, nodes, present, R), x_hat,
-            info)
+    present, R, Q = next_extras(config, state, mask_k, R_k, Q_k)
+    kept = window if present is None else per_node_weights(window)
+    return (MHEState(z, kept, state.count + 1, state.x_bar0, x_a, P, nodes, present, R, Q),
+            x_hat, info)
 
 
 def window_objective(config: MHEConfig, system, z, window: WindowData):
@@ -574,7 +600,8 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
     by default). A NaN in y (``Observation.mask``) is a missing output: it drops out of every
     window that holds its node and out of the arrival EKF (``next_window``); a per-sample ``R``
     (N+1, p, p) of ``base.run`` weights each node by its own R^-1 (the MHE samples' R; those of
-    the samples between them are not read). A run's ``t`` must step by meas_dt
+    the samples between them are not read), a per-sample ``Q`` (N+1, n, n) the process
+    weight of each interval (mhe_dt = meas_dt only). A run's ``t`` must step by meas_dt
     (``base.check_times``: its model steps are built for it).
     """
     check_config(config, system)
@@ -592,7 +619,11 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
                          jnp.asarray(0, jnp.int32), x0_hat, jnp.zeros(system.n_inputs))
 
     def solve(st: _EstState, obs: Observation):
-        mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u, obs.mask, obs.R)
+        if obs.Q is not None and kk != 1:
+            raise JaxobsError(f"Q: a per-sample Q needs an MHE step of one sample (mhe_dt = the "
+                              f"sample time {meas_dt:g}), got mhe_dt {config.mhe_dt:g}")
+        mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u, obs.mask, obs.R,
+                                    obs.Q)
         return mhe, x_hat, MHEDiagnostics(info.iterations, info.cost, info.grad_norm,
                                           info.converged, jnp.asarray(True),
                                           mhe.z if keep_window else None)
@@ -608,7 +639,7 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
         return _EstState(mhe, st.tick + 1, x_hat, obs.u), StepOutput(x_hat, diag)
 
     return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe",
-                     dt=float(meas_dt), accepts=("mask", "R"))
+                     dt=float(meas_dt), accepts=("mask", "R", "Q"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -648,9 +679,9 @@ class _ByIdentity:
 
 
 @functools.partial(jax.jit, static_argnames=("system_box",))
-def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None, R=None):
+def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None, R=None, Q=None):
     system = system_box.obj
-    missing = mask is not None or R is not None
+    missing = mask is not None or R is not None or Q is not None
     if missing and mask is None:
         mask = jnp.ones(y.shape, dtype=bool)
 
@@ -659,7 +690,7 @@ def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None, R
             st, x_hat, info = mhe_step(config, system, st, *inp)
             return st, (x_hat, info)
 
-        data = (yy, u, mm, R) if missing else (yy, u)
+        data = (yy, u, mm, R, Q) if missing else (yy, u)
         _, (xs, infos) = jax.lax.scan(body, mhe_init(config, system, x00, missing), data)
         return xs, infos
 
@@ -678,6 +709,7 @@ def run_mhe_batched(
     x0_hat=None,
     mask=None,
     R=None,
+    Q=None,
 ) -> EstimateResult:
     """Run the MHE for a batch of seeds on the MHE grid.
 
@@ -687,7 +719,8 @@ def run_mhe_batched(
     Missing outputs: ``mask`` (S, N+1, p) bool, False where y's entry is missing, or a NaN in
     a concrete y (``make_mhe``); None with no NaN: the run traced without masks. ``R``
     (N+1, p, p): a measurement covariance per sample (shared by the seeds), node weights
-    R_k^-1 (``next_window``); its MHE samples' entries are read.
+    R_k^-1 (``next_window``); its MHE samples' entries are read. ``Q`` (N+1, n, n): the
+    process covariance of each step (mhe_dt = the sample time only).
     Seeds run ``SEED_CHUNK`` at a time (vmap within, lax.map across chunks).
     Differentiable w.r.t. the weights in ``config`` (and y, x0_hat).
     """
@@ -720,16 +753,24 @@ def run_mhe_batched(
     else:
         y = jnp.asarray(y, dtype=jnp.float64)[:, idx]
     u = jnp.asarray(u, dtype=jnp.float64)[idx]
-    if R is not None:
-        check_shape("R", R, (t.shape[0], p, p))
-        if _is_concrete(R):
-            low = np.linalg.eigvalsh(0.5 * (np.asarray(R) + np.swapaxes(np.asarray(R), 1, 2)))
-            if np.any(low.min(axis=1) <= 0):
-                k = int(np.argmax(low.min(axis=1) <= 0))
-                raise JaxobsError(f"R: expected positive definite matrices, got R[{k}] with "
-                                  f"eigenvalue {low[k].min()!r}")
-        R = jnp.asarray(R, dtype=jnp.float64)[idx]
-    return _run_core(config, _ByIdentity(system), y, u, x0_hat, mask, R)
+    if Q is not None and idx.size != t.shape[0]:
+        raise JaxobsError(f"Q: a per-sample Q needs an MHE step of one sample (mhe_dt = the "
+                          f"sample time {_meas_dt(t):g}), got mhe_dt {config.mhe_dt:g}")
+    R, Q = (None if c is None else _per_sample_covariance(name, c, (t.shape[0], m, m))[idx]
+            for name, c, m in (("R", R, p), ("Q", Q, n)))
+    return _run_core(config, _ByIdentity(system), y, u, x0_hat, mask, R, Q)
+
+
+def _per_sample_covariance(name: str, c, shape):
+    """``c`` checked: of ``shape`` (N+1, m, m) and (if concrete) positive definite."""
+    check_shape(name, c, shape)
+    if _is_concrete(c):
+        low = np.linalg.eigvalsh(0.5 * (np.asarray(c) + np.swapaxes(np.asarray(c), 1, 2)))
+        if np.any(low.min(axis=1) <= 0):
+            k = int(np.argmax(low.min(axis=1) <= 0))
+            raise JaxobsError(f"{name}: expected positive definite matrices, got {name}[{k}] "
+                              f"with eigenvalue {low[k].min()!r}")
+    return jnp.asarray(c, dtype=jnp.float64)
 
 
 def noise_model_config(scenario, mhe_dt: float, **kw) -> MHEConfig:

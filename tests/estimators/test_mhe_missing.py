@@ -25,6 +25,8 @@ WV = np.array([[10.0, 3.0], [3.0, 5.0]])  # correlated: removing a row is not ze
 GAPS = ((2, 1), (4, 0), (4, 1), (6, 0))  # (MHE sample, output): sample 4 has neither
 # a measurement covariance per MHE sample (time-varying R), correlated as Wv^-1
 RS = np.linalg.inv(WV)[None] * (1.0 + 0.6 * np.sin(np.arange(10)))[:, None, None]
+# and a process covariance per step (time-varying Q; the config's Ww = 200 I otherwise)
+QS = np.eye(4)[None] / 200.0 * (1.0 + 0.5 * np.cos(np.arange(10)))[:, None, None]
 
 
 @pytest.fixture(scope="module")
@@ -38,20 +40,20 @@ def gapped():
     return sc, tr, idx, y
 
 
-def _sequence(cfg, system, y, u, R=None):
+def _sequence(cfg, system, y, u, R=None, Q=None):
     """Each MHE sample's window, warm start, optimum, estimate and arrival EKF (x_a, P) over
-    y (M, p) with NaN, run by ``mhe_step`` with the mask (and R (M, p, p) per sample)."""
+    y (M, p) with NaN, run by ``mhe_step`` with the mask (and R (M, p, p), Q (M, n, n) per
+    sample)."""
     mask = ~np.isnan(y)
 
     @jax.jit
     def scan(y, u, mask):
         def body(st, inp):
-            inp = (*inp, None) if R is None else inp
             window, z_warm, arrival = next_window(cfg, system, st, *inp)
             st, x_hat, info = mhe_step(cfg, system, st, *inp)
             return st, (window, z_warm, st.z, x_hat, info, arrival)
 
-        data = (y, u, mask) if R is None else (y, u, mask, jnp.asarray(R))
+        data = (y, u, mask, *(None if c is None else jnp.asarray(c) for c in (R, Q)))
         return jax.lax.scan(body, mhe_init(cfg, system, jnp.zeros(4), missing=True), data)[1]
 
     return jax.tree.map(np.asarray, scan(jnp.asarray(np.nan_to_num(y, nan=7.0)), u, mask))
@@ -82,7 +84,7 @@ def _residual(zf, window, L0, Lw, Lv):
     F = discretise(system, 0.05)
     z = zf.reshape(window.y.shape[0], 4)
     r0 = L0.T @ (z[0] - window.x_bar)
-    rw = (z[1:] - jax.vmap(F)(z[:-1], window.u[:-1])) @ Lw
+    rw = jnp.einsum("ka,kab->kb", z[1:] - jax.vmap(F)(z[:-1], window.u[:-1]), Lw)
     rv = jnp.einsum("ka,kab->kb", window.y - z @ system.C.T, Lv)
     return jnp.concatenate([r0, rw.ravel(), rv.ravel()])
 
@@ -116,29 +118,44 @@ def per_sample_R_run(gapped):
     return _sequence(_config(), sc.system, y, tr.u[idx], RS)
 
 
-@pytest.mark.parametrize("solver, per_sample_R", [("gauss-newton", False), ("lbfgs", False),
-                                                  ("gauss-newton", True)])
+def _interval_whitening(cfg, k, Qs=None):
+    """Per interval of MHE sample k's window: Lw_i (K-1, n, n) with Lw_i Lw_i^T = Q_j^-1,
+    j the sample of the interval's first node (Qs[j] once it has come, else Ww^-1 = I/200)."""
+    N = cfg.horizon
+    out = np.zeros((N, 4, 4))
+    for i in range(N):
+        j = i if k <= N else k - N + i
+        Q = np.eye(4) / 200.0 if Qs is None or j > k else Qs[j]
+        out[i] = np.linalg.cholesky(np.linalg.inv(Q))
+    return out
+
+
+@pytest.mark.parametrize("solver, per_sample", [("gauss-newton", ""), ("lbfgs", ""),
+                                                ("gauss-newton", "R"), ("gauss-newton", "RQ")])
 def test_every_window_with_gaps_matches_scipy(gapped, gauss_newton_run, per_sample_R_run, solver,
-                                              per_sample_R):
+                                              per_sample):
     """Windows 0..9 (horizon 3: growing, then moving) over a gap of one output (samples 2, 6)
     and of a whole sample (4), with a correlated measurement weight, or a time-varying
-    correlated R per sample (each node weighted by its own R_j^-1): the optimum equals
+    correlated R per sample (each node weighted by its own R_j^-1), and a time-varying Q
+    (each interval by its first node's Q_j^-1): the optimum equals
     scipy's LM solution (polished by two Newton steps of the reference cost) to 1e-8, and the
     window cost at it equals the reference |r|^2 to 1e-12. The missing entries are fed as 7.0
     (with the mask): read, they would move the optimum far from the reference."""
     sc, tr, idx, y = gapped
     cfg = _config(solver)
-    Rs = RS if per_sample_R else None
+    Rs = RS if "R" in per_sample else None
+    Qs = QS if "Q" in per_sample else None
     windows, z_warm, z_opt, x_hat, info, _ = (
-        per_sample_R_run if per_sample_R else gauss_newton_run if solver == "gauss-newton"
+        _sequence(cfg, sc.system, y, tr.u[idx], RS, QS) if Qs is not None
+        else per_sample_R_run if Rs is not None
+        else gauss_newton_run if solver == "gauss-newton"
         else _sequence(cfg, sc.system, y, tr.u[idx]))
     assert info.converged.all(), info
     L0 = np.linalg.cholesky(np.eye(4) * 100.0)
-    Lw = np.linalg.cholesky(np.eye(4) * 200.0)
     for k in range(y.shape[0]):
         window = jax.tree.map(lambda a, k=k: jnp.asarray(a[k]), windows)
         L0k = np.eye(4) if k <= cfg.horizon else L0  # full information: l0 = I
-        args = (window, jnp.asarray(L0k), jnp.asarray(Lw),
+        args = (window, jnp.asarray(L0k), jnp.asarray(_interval_whitening(cfg, k, Qs)),
                 jnp.asarray(_present_whitening(cfg, y, k, Rs)))
         sol = least_squares(lambda v, args=args: np.asarray(RES(v, *args)), z_warm[k].ravel(),
                             jac=lambda v, args=args: np.asarray(JAC(v, *args)), method="lm",
@@ -155,16 +172,16 @@ def test_every_window_with_gaps_matches_scipy(gapped, gauss_newton_run, per_samp
 
 
 
-@pytest.mark.parametrize("per_sample_R", [False, True])
-def test_arrival_ekf_skips_the_missing_outputs(gapped, per_sample_R):
+@pytest.mark.parametrize("per_sample", [False, True])
+def test_arrival_ekf_skips_the_missing_outputs(gapped, per_sample):
     """arrival "ekf", horizon 1: the arrival EKF's (x_a, P) of each moving window equals a
     numpy EKF over the leaving samples with the missing rows removed (C, y, R = Wv^-1 rows),
     1e-10; it passes samples 2 (one output), 4 (none) and 6 (one output). With a per-sample
-    R, each update uses the leaving sample's R_j."""
+    R and Q, each update uses the leaving sample's R_j, each prediction its Q_j."""
     sc, tr, idx, y = gapped
     cfg = MHEConfig(mhe_dt=0.05, horizon=1, measurement_weight=WV, arrival="ekf", tol=1e-12)
-    Rs = RS if per_sample_R else None
-    _, _, _, _, _, (x_a, P_a) = _sequence(cfg, sc.system, y, tr.u[idx], Rs)
+    Rs, Qs = (RS, QS) if per_sample else (None, None)
+    _, _, _, _, _, (x_a, P_a) = _sequence(cfg, sc.system, y, tr.u[idx], Rs, Qs)
     F = discretise(sc.system, 0.05)
     dF = jax.jacfwd(F)
     C, R, Q = np.asarray(sc.system.C), np.linalg.inv(WV), np.eye(4) / 200.0
@@ -180,7 +197,8 @@ def test_arrival_ekf_skips_the_missing_outputs(gapped, per_sample_R):
             P = (np.eye(4) - K @ Cj) @ P
         u = np.asarray(tr.u[idx[j]])
         A = np.asarray(dF(jnp.asarray(x), jnp.asarray(u)))
-        x, P = np.asarray(F(jnp.asarray(x), jnp.asarray(u))), A @ P @ A.T + Q
+        Qj = Q if Qs is None else Qs[j]
+        x, P = np.asarray(F(jnp.asarray(x), jnp.asarray(u))), A @ P @ A.T + Qj
         np.testing.assert_allclose(x_a[k], x, rtol=0, atol=1e-10, err_msg=f"window {k}")
         np.testing.assert_allclose(P_a[k], P, rtol=1e-10, atol=1e-12, err_msg=f"window {k}")
 
@@ -251,5 +269,8 @@ def test_the_estimator_takes_per_sample_R_and_gaps(gapped, per_sample_R_run):
     got = np.asarray(run(make_mhe(sc.system, _config(), sc.dt), y_meas, tr.t, tr.u,
                          R=R).x_hat)[idx]
     np.testing.assert_allclose(got, per_sample_R_run[3], rtol=0, atol=1e-10)
+    with pytest.raises(Exception, match="^Q: a per-sample Q needs an MHE step of one sample"):
+        run(make_mhe(sc.system, _config(), sc.dt), y_meas, tr.t, tr.u,
+            Q=np.broadcast_to(np.eye(4), (y_meas.shape[0], 4, 4)))
     with pytest.raises(Exception, match="^R: expected positive definite"):
         run_mhe_batched(_config(), sc.system, y_meas[None], tr.t, tr.u, R=-R)
