@@ -7,8 +7,11 @@ z (K, n) (multiple shooting; the process noises are omega_i = z_{i+1} - F(z_i, u
                              + sum_i m_i |y_i - h(z_i)|^2_Wv
 
 with P the prior (arrival) weight and m_i in {0, 1} masking nodes without a measurement yet
-(the full-information phase). The Gauss-Newton Hessian of J/2 is block tridiagonal, so a step
-is a block-Cholesky (Riccati / RTS-like) sweep over the nodes: O(K n^3).
+(the full-information phase). Wv may be one per node (``WindowData.measurement_weight``
+(K, p, p)): zero in the rows and columns of a node's missing outputs, which then add nothing
+(``node_measurement_weights``); the block algebra takes either. The Gauss-Newton Hessian of
+J/2 is block tridiagonal, so a step is a block-Cholesky (Riccati / RTS-like) sweep over the
+nodes: O(K n^3).
 
 The solvers (``mhe_optax``) return the optimum through ``attach_implicit``: forward it is the
 identity, and its JVP is the implicit-function-theorem derivative dz* = -H^-1 d(grad J) with H
@@ -209,7 +212,9 @@ class WindowData(NamedTuple):
     """Everything the window cost depends on (all differentiable array leaves).
 
     x_bar (n,) prior mean of node 0, prior_weight (n, n), process_weight (n, n),
-    measurement_weight (p, p), y (K, p), u (K, s), mask (K,) 1.0 where node i has a measurement.
+    measurement_weight (p, p) shared by the nodes, or (K, p, p) one per node (missing outputs:
+    ``node_measurement_weights``), y (K, p), u (K, s), mask (K,) 1.0 where node i has a
+    measurement.
     """
 
     x_bar: Array
@@ -219,6 +224,20 @@ class WindowData(NamedTuple):
     y: Array
     u: Array
     mask: Array
+
+
+def node_measurement_weights(weight, present, R=None):
+    """The per-node measurement weights (K, p, p) of a window whose outputs are missing where
+    ``present`` (K, p) is 0.0: node i's weight is that of its present outputs alone,
+    M_i (M_i R_i M_i + I - M_i)^-1 M_i with M_i = diag(present_i) and R_i the node's
+    measurement covariance, ``R`` (K, p, p) or weight^-1 for every node (the present rows'
+    block of R_i inverted, the missing rows and columns zero: the measurement with those rows
+    removed, as in the Kalman update ``linalg.masked_rows``; for a diagonal weight, its present
+    rows and columns)."""
+    R = jnp.linalg.inv(weight) if R is None else R
+    m = present[:, :, None] * present[:, None, :]
+    inner = m * R + jax.vmap(jnp.diag)(1.0 - present)
+    return m * jnp.linalg.inv(0.5 * (inner + tr(inner)))
 
 
 class Model(NamedTuple):

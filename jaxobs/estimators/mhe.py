@@ -22,6 +22,11 @@ node (and, in the implicit gradient, its curvature); the arrival EKF updates thr
   x_bar = F(chi_{0|k-1}), with weight ``arrival_weight`` (the paper's 100 I; arrival "fixed").
   arrival "ekf" replaces it by an EKF running N samples behind (the usual arrival-cost update).
 - warm start: the previous solution shifted by one node, the new node predicted by F.
+- missing outputs (a NaN in y: ``make_mhe`` through ``Observation.mask``, ``run_mhe_batched``
+  from y or its ``mask``): a node's measurement term keeps only its present outputs, with
+  weight (R_present)^-1, R = Wv^-1 (for a diagonal Wv its present rows and columns;
+  ``_mhe_solvers.node_measurement_weights``), in every window that holds the node, and the
+  arrival EKF skips them in its update. A run without NaN is traced as before (the shared Wv).
 
 Defaults are the paper's: Euler discretisation, l0 = I, arrival 100 I, and its stage weight
 200 I on the process noise. The paper prints the stage weight as 200 I_4 (a 4x4, the size of
@@ -57,6 +62,7 @@ from jaxobs.estimators._mhe_solvers import (
     WindowData,
     is_linear_output,
     model_at_nodes,
+    node_measurement_weights,
     point_nodes,
     window_cost,
 )
@@ -227,9 +233,14 @@ class MHEState(NamedTuple):
     """What a step carries: the last window's solution z (N+1, n) and its data, the number of
     MHE samples consumed ``count`` (), the full-information prior mean x_bar0 (n,), and the
     arrival EKF's mean x_a (n,) and covariance P (n, n) at the window's first node (used by
-    arrival "ekf"; else left at x0_hat, prior_weight^-1), and the model at z's nodes
+    arrival "ekf"; else left at x0_hat, prior_weight^-1), the model at z's nodes
     (``NodeModel``, the Gauss-Newton solver's last evaluation: the next window's first
-    linearization reuses it, ``warm_nodes``; None for the L-BFGS solvers)."""
+    linearization reuses it, ``warm_nodes``; None for the L-BFGS solvers), ``present``
+    (K, p): 1.0 where the window's output was measured, 0.0 where it is missing, ``R``
+    (K, p, p) the nodes' measurement covariances (Wv^-1, or a run's per-sample R) and ``Q``
+    (K, n, n) the process covariances of the steps from the nodes (Ww^-1, or a run's
+    per-sample Q); carried for a run with per-sample extras, ``mhe_init(..., missing=True)``,
+    else None."""
 
     z: Array
     window: WindowData
@@ -238,6 +249,9 @@ class MHEState(NamedTuple):
     x_a: Array
     P: Array
     nodes: NodeModel | None = None
+    present: Array | None = None
+    R: Array | None = None
+    Q: Array | None = None
 
 
 class MHEDiagnostics(NamedTuple):
@@ -359,8 +373,11 @@ def mhe_sample_indices(t, mhe_dt: float) -> np.ndarray:
 # the step on the MHE grid
 
 
-def mhe_init(config: MHEConfig, system, x0_hat) -> MHEState:
-    """The state before the first sample: z the model's free run from x0_hat (u = 0)."""
+def mhe_init(config: MHEConfig, system, x0_hat, missing: bool = False) -> MHEState:
+    """The state before the first sample: z the model's free run from x0_hat (u = 0).
+    ``missing``: the run's samples may have missing outputs or their own R, Q (``mhe_step``'s
+    ``mask_k``, ``R_k``, ``Q_k``): the state carries them (``MHEState.present``, ``.R``,
+    ``.Q``)."""
     n, p, s = system.n_states, system.n_outputs, system.n_inputs
     K = config.horizon + 1
     F = mhe_model(system, config).transition
@@ -382,26 +399,81 @@ def mhe_init(config: MHEConfig, system, x0_hat) -> MHEState:
     P0 = jnp.linalg.inv(window.prior_weight)
     nodes = (model_at_nodes(mhe_model(system, config), z, window.u, seeds_last=False)
              if config.solver == "gauss-newton" else None)
-    return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0, nodes)
+    present = R = Q = None
+    if missing:  # the per-node weights of next_window's windows (all measured so far)
+        present = jnp.ones((K, p))
+        R = jnp.broadcast_to(jnp.linalg.inv(window.measurement_weight), (K, p, p))
+        Q = jnp.broadcast_to(jnp.linalg.inv(window.process_weight), (K, n, n))
+        window = per_node_weights(window)
+    return MHEState(z, window, jnp.asarray(0, jnp.int32), x0_hat, x0_hat, P0, nodes, present,
+                    R, Q)
 
 
-def _arrival_ekf(config: MHEConfig, system, state: MHEState):
+def per_node_weights(window: WindowData) -> WindowData:
+    """``window`` with its shared measurement and process weights broadcast to one per node
+    (K, p, p) and one per interval (K-1, n, n), as a state with per-sample extras carries
+    them (weights already per node stay)."""
+    K = window.y.shape[0]
+    Wv, Ww = window.measurement_weight, window.process_weight
+    return window._replace(
+        measurement_weight=Wv if Wv.ndim == 3 else jnp.broadcast_to(Wv, (K, *Wv.shape)),
+        process_weight=Ww if Ww.ndim == 3 else jnp.broadcast_to(Ww, (K - 1, *Ww.shape)))
+
+
+def _arrival_ekf(config: MHEConfig, system, state: MHEState, missing: bool = False):
     """The arrival EKF's step over the leaving node: update with its measurement (the model's
-    output, ``updates.measurement_update``: linear or extended), predict through F."""
+    output, ``updates.measurement_update``: linear or extended; ``missing``: skipping the
+    outputs missing there, ``state.present[0]``, with its covariance ``state.R[0]``), predict
+    through F (with ``state.Q[0]`` then)."""
     n, p = system.n_states, system.n_outputs
     F = mhe_model(system, config).transition
     u0, y0 = state.window.u[0], state.window.y[0]
     Q = jnp.linalg.inv(_weight_matrix(config.process_weight, n))
     R = jnp.linalg.inv(_weight_matrix(config.measurement_weight, p))
-    x, P = measurement_update(system, R)(state.x_a, state.P, y0, u0)[:2]
+    mask, R_0 = (state.present[0] > 0.5, state.R[0]) if missing else (None, None)
+    Q = state.Q[0] if missing else Q
+    x, P = measurement_update(system, R)(state.x_a, state.P, y0, u0, R_k=R_0, mask=mask)[:2]
     A = jax.jacfwd(F)(x, u0)
     x = F(x, u0)
     P = A @ P @ A.T + Q
     return x, 0.5 * (P + P.T)
 
 
-def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
-    """The next sample's window (WindowData), warm start z (N+1, n), arrival EKF (x_a, P)."""
+def next_extras(config: MHEConfig, state: MHEState, mask_k, R_k, Q_k=None):
+    """The next window's (``MHEState.present`` (K, p), ``.R`` (K, p, p), ``.Q`` (K, n, n))
+    with the new sample's ``mask_k`` (p,) (True: measured; None: all), ``R_k`` (p, p) (None:
+    Wv^-1) and ``Q_k`` (n, n) (None: Ww^-1) in its slot; the state's as they are when all
+    are None."""
+    if mask_k is None and R_k is None and Q_k is None:
+        return state.present, state.R, state.Q
+    if state.present is None:
+        raise JaxobsError("mask_k, R_k, Q_k: a sample with a mask or its own R or Q needs a "
+                          "state that carries them; expected mhe_init(..., missing=True)")
+    N, k = config.horizon, state.count
+    p, n = state.present.shape[-1], state.Q.shape[-1]
+    m = jnp.ones(p) if mask_k is None else jnp.asarray(mask_k).astype(jnp.float64)
+    R = (jnp.linalg.inv(_weight_matrix(config.measurement_weight, p)) if R_k is None
+         else jnp.asarray(R_k, dtype=jnp.float64))
+    Q = (jnp.linalg.inv(_weight_matrix(config.process_weight, n)) if Q_k is None
+         else jnp.asarray(Q_k, dtype=jnp.float64))
+
+    def slot_in(old, new):
+        fi = old.at[jnp.minimum(k, N)].set(new)
+        return jnp.where(k <= N, fi, jnp.concatenate([old[1:], new[None]], axis=0))
+
+    return slot_in(state.present, m), slot_in(state.R, R), slot_in(state.Q, Q)
+
+
+def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None, R_k=None,
+                Q_k=None):
+    """The next sample's window (WindowData), warm start z (N+1, n), arrival EKF (x_a, P).
+    ``mask_k`` (p,) bool, False where y_k's output is missing (its entry of y_k then ignored),
+    ``R_k`` (p, p) y_k's measurement covariance: the window's measurement weight is per node,
+    (R_i[P, P])^-1 in the present rows P, zero elsewhere (``node_measurement_weights``), and
+    the arrival EKF updates with the same rows and R. ``Q_k`` (n, n): the process covariance
+    of the step from y_k's sample, interval i weighted by Q_j^-1 of its first node's sample j
+    (one weight per interval, (K-1, n, n)). All None: every output measured, Wv and Ww shared
+    (the run traced as without extras)."""
     n, p = system.n_states, system.n_outputs
     N = config.horizon
     K = N + 1
@@ -410,6 +482,8 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
     old = state.window
     full = k <= N
     slot = jnp.minimum(k, N)
+    if mask_k is not None:  # a missing entry's value is never read (weight 0), NaN or not
+        y_k = jnp.where(mask_k, y_k, 0.0)
     # full information (left-aligned, nodes 0..k active)
     y_fi = old.y.at[slot].set(y_k)
     u_fi = old.u.at[slot].set(u_k)
@@ -424,7 +498,7 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
         return jnp.where(full, a, b)
 
     if config.arrival == "ekf":
-        x_a, P = _arrival_ekf(config, system, state)
+        x_a, P = _arrival_ekf(config, system, state, state.present is not None)
         x_a, P = pick(state.x_a, x_a), pick(state.P, P)
         arrival = x_a
         W_arrival = jnp.linalg.inv(P)
@@ -432,11 +506,19 @@ def next_window(config: MHEConfig, system, state: MHEState, y_k, u_k):
     else:
         x_a, P = state.x_a, state.P
         W_arrival = _weight_matrix(config.arrival_weight, n)
+    Wv = _weight_matrix(config.measurement_weight, p)
+    Ww = _weight_matrix(config.process_weight, n)
+    if mask_k is not None or R_k is not None or Q_k is not None:
+        present, R_nodes, Q_nodes = next_extras(config, state, mask_k, R_k, Q_k)
+        Wv = node_measurement_weights(Wv, present, R_nodes)
+        if Q_k is not None:
+            Ww = jnp.linalg.inv(Q_nodes[:-1])
+            Ww = 0.5 * (Ww + jnp.swapaxes(Ww, -1, -2))
     window = WindowData(
         x_bar=pick(state.x_bar0, arrival),
         prior_weight=pick(_weight_matrix(config.prior_weight, n), W_arrival),
-        process_weight=_weight_matrix(config.process_weight, n),
-        measurement_weight=_weight_matrix(config.measurement_weight, p),
+        process_weight=Ww,
+        measurement_weight=Wv,
         y=pick(y_fi, y_mw),
         u=pick(u_fi, u_mw),
         mask=pick(mask_fi, jnp.ones(K)),
@@ -475,14 +557,21 @@ def warm_nodes(model: Model, state: MHEState, z0, window: WindowData) -> NodeMod
     return nodes._replace(hz=base.hz.at[slot].set(h), H=base.H.at[slot].set(H))
 
 
-def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k):
-    """Consume the MHE sample (y_k (p,), u_k (s,)): (new state, x_hat (n,), SolveInfo)."""
-    window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k)
+def mhe_step(config: MHEConfig, system, state: MHEState, y_k, u_k, mask_k=None, R_k=None,
+             Q_k=None):
+    """Consume the MHE sample (y_k (p,), u_k (s,)): (new state, x_hat (n,), SolveInfo).
+    ``mask_k`` (p,) bool: False where y_k's output is missing; ``R_k`` (p, p) its covariance,
+    ``Q_k`` (n, n) that of the step from it (``next_window``; the state from
+    ``mhe_init(..., missing=True)``)."""
+    window, z0, (x_a, P) = next_window(config, system, state, y_k, u_k, mask_k, R_k, Q_k)
     model = mhe_model(system, config)
     nodes0 = None if state.nodes is None else warm_nodes(model, state, z0, window)
     z, info, nodes = solve_window_warm(model, _spec(config), z0, window, nodes0)
     x_hat = z[jnp.minimum(state.count, config.horizon)]
-    return MHEState(z, window, state.count + 1, state.x_bar0, x_a, P, nodes), x_hat, info
+    present, R, Q = next_extras(config, state, mask_k, R_k, Q_k)
+    kept = window if present is None else per_node_weights(window)
+    return (MHEState(z, kept, state.count + 1, state.x_bar0, x_a, P, nodes, present, R, Q),
+            x_hat, info)
 
 
 def window_objective(config: MHEConfig, system, z, window: WindowData):
@@ -508,7 +597,12 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
     is the model's prediction (the same discretisation at meas_dt) from the last one.
     Diagnostics: ``MHEDiagnostics`` per measurement sample; ``outputs=("window",)`` adds each
     step's window trajectory (N+1, n) (the smoothed estimates; N+1 n floats per step, so off
-    by default).
+    by default). A NaN in y (``Observation.mask``) is a missing output: it drops out of every
+    window that holds its node and out of the arrival EKF (``next_window``); a per-sample ``R``
+    (N+1, p, p) of ``base.run`` weights each node by its own R^-1 (the MHE samples' R; those of
+    the samples between them are not read), a per-sample ``Q`` (N+1, n, n) the process
+    weight of each interval (mhe_dt = meas_dt only). A run's ``t`` must step by meas_dt
+    (``base.check_times``: its model steps are built for it).
     """
     check_config(config, system)
     outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs)
@@ -521,11 +615,15 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
 
     def init(x0_hat):
         x0_hat = jnp.asarray(x0_hat, dtype=jnp.float64)
-        return _EstState(mhe_init(config, system, x0_hat), jnp.asarray(0, jnp.int32), x0_hat,
-                         jnp.zeros(system.n_inputs))
+        return _EstState(mhe_init(config, system, x0_hat, missing=True),
+                         jnp.asarray(0, jnp.int32), x0_hat, jnp.zeros(system.n_inputs))
 
     def solve(st: _EstState, obs: Observation):
-        mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u)
+        if obs.Q is not None and kk != 1:
+            raise JaxobsError(f"Q: a per-sample Q needs an MHE step of one sample (mhe_dt = the "
+                              f"sample time {meas_dt:g}), got mhe_dt {config.mhe_dt:g}")
+        mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u, obs.mask, obs.R,
+                                    obs.Q)
         return mhe, x_hat, MHEDiagnostics(info.iterations, info.cost, info.grad_norm,
                                           info.converged, jnp.asarray(True),
                                           mhe.z if keep_window else None)
@@ -540,7 +638,8 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
         mhe, x_hat, diag = jax.lax.cond(st.tick % kk == 0, solve, predict, st, obs)
         return _EstState(mhe, st.tick + 1, x_hat, obs.u), StepOutput(x_hat, diag)
 
-    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe")
+    return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe",
+                     dt=float(meas_dt), accepts=("mask", "R", "Q"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -580,18 +679,22 @@ class _ByIdentity:
 
 
 @functools.partial(jax.jit, static_argnames=("system_box",))
-def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0):
+def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None, R=None, Q=None):
     system = system_box.obj
+    missing = mask is not None or R is not None or Q is not None
+    if missing and mask is None:
+        mask = jnp.ones(y.shape, dtype=bool)
 
-    def one(yy, x00):
+    def one(yy, x00, mm=None):
         def body(st, inp):
             st, x_hat, info = mhe_step(config, system, st, *inp)
             return st, (x_hat, info)
 
-        _, (xs, infos) = jax.lax.scan(body, mhe_init(config, system, x00), (yy, u))
+        data = (yy, u, mm, R, Q) if missing else (yy, u)
+        _, (xs, infos) = jax.lax.scan(body, mhe_init(config, system, x00, missing), data)
         return xs, infos
 
-    xs, infos = _chunked_vmap(one, (y, x0), SEED_CHUNK)
+    xs, infos = _chunked_vmap(one, (y, x0, mask) if missing else (y, x0), SEED_CHUNK)
     diag = MHEDiagnostics(infos.iterations, infos.cost, infos.grad_norm, infos.converged,
                           jnp.ones_like(infos.converged))
     return EstimateResult(xs, diag)
@@ -604,12 +707,20 @@ def run_mhe_batched(
     t,
     u=None,
     x0_hat=None,
+    mask=None,
+    R=None,
+    Q=None,
 ) -> EstimateResult:
     """Run the MHE for a batch of seeds on the MHE grid.
 
     y (S, N+1, p) measurements on the grid t (N+1,), u (N+1, s) or None (zero), x0_hat (n,) or
     (S, n) (default zero). The MHE sees samples ``mhe_sample_indices(t, config.mhe_dt)``
     (M+1 of them) and returns x_hat (S, M+1, n) with ``MHEDiagnostics`` (S, M+1) per step.
+    Missing outputs: ``mask`` (S, N+1, p) bool, False where y's entry is missing, or a NaN in
+    a concrete y (``make_mhe``); None with no NaN: the run traced without masks. ``R``
+    (N+1, p, p): a measurement covariance per sample (shared by the seeds), node weights
+    R_k^-1 (``next_window``); its MHE samples' entries are read. ``Q`` (N+1, n, n): the
+    process covariance of each step (mhe_dt = the sample time only).
     Seeds run ``SEED_CHUNK`` at a time (vmap within, lax.map across chunks).
     Differentiable w.r.t. the weights in ``config`` (and y, x0_hat).
     """
@@ -632,9 +743,34 @@ def run_mhe_batched(
     if x0_hat.shape == (n,):
         x0_hat = jnp.broadcast_to(x0_hat, (S, n))
     check_shape("x0_hat", x0_hat, (S, n))
-    y = jnp.asarray(y, dtype=jnp.float64)[:, idx]
+    if mask is None and not isinstance(y, jax.core.Tracer) and np.isnan(np.asarray(y)).any():
+        mask = ~np.isnan(np.asarray(y))
+    if mask is not None:
+        check_shape("mask", mask, jnp.shape(y))
+        mask = jnp.asarray(mask, dtype=bool)
+        y = jnp.where(mask, jnp.asarray(y, dtype=jnp.float64), 0.0)[:, idx]
+        mask = mask[:, idx]
+    else:
+        y = jnp.asarray(y, dtype=jnp.float64)[:, idx]
     u = jnp.asarray(u, dtype=jnp.float64)[idx]
-    return _run_core(config, _ByIdentity(system), y, u, x0_hat)
+    if Q is not None and idx.size != t.shape[0]:
+        raise JaxobsError(f"Q: a per-sample Q needs an MHE step of one sample (mhe_dt = the "
+                          f"sample time {_meas_dt(t):g}), got mhe_dt {config.mhe_dt:g}")
+    R, Q = (None if c is None else _per_sample_covariance(name, c, (t.shape[0], m, m))[idx]
+            for name, c, m in (("R", R, p), ("Q", Q, n)))
+    return _run_core(config, _ByIdentity(system), y, u, x0_hat, mask, R, Q)
+
+
+def _per_sample_covariance(name: str, c, shape):
+    """``c`` checked: of ``shape`` (N+1, m, m) and (if concrete) positive definite."""
+    check_shape(name, c, shape)
+    if _is_concrete(c):
+        low = np.linalg.eigvalsh(0.5 * (np.asarray(c) + np.swapaxes(np.asarray(c), 1, 2)))
+        if np.any(low.min(axis=1) <= 0):
+            k = int(np.argmax(low.min(axis=1) <= 0))
+            raise JaxobsError(f"{name}: expected positive definite matrices, got {name}[{k}] "
+                              f"with eigenvalue {low[k].min()!r}")
+    return jnp.asarray(c, dtype=jnp.float64)
 
 
 def noise_model_config(scenario, mhe_dt: float, **kw) -> MHEConfig:
