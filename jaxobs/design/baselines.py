@@ -40,6 +40,7 @@ from jaxobs.design.nlpv_lmi import (
     solve_vertex_lmi,
 )
 from jaxobs.design.polytope import gamma_from_jacobian_bounds, jacobian_vertices, vertices
+from jaxobs.systems.base import control_affine_system_of
 
 
 def design_dmvt(
@@ -69,7 +70,7 @@ def design_dmvt(
         Other arguments as ``design_nlpv``.
     """
     check_positive("sigma", sigma)
-    sys = embedding.system
+    sys = control_affine_system_of(embedding, "the DMVT LMI design")
     names = embedding.theta_names
     box = as_box(theta_bounds, names, "theta_bounds")
     m, n = embedding.n_nonlinear, sys.n_states
@@ -130,7 +131,7 @@ def design_quasi_lpv(
     The gain is L(rho) = L0 + sum_i rho_i L_i (all rho are gain parameters).
     """
     check_positive("sigma", sigma)
-    sys = embedding.system
+    sys = control_affine_system_of(embedding, "the quasi-LPV LMI design")
     names = embedding.rho_names
     box = as_box(rho_bounds, names, "rho_bounds")
     E, D = noise_maps(sys, E, D)

@@ -42,6 +42,7 @@ from jaxobs.design.polytope import (
     jacobian_vertices,
     vertices,
 )
+from jaxobs.systems.base import control_affine_system_of
 
 #: Strictness margins (P >= P_MIN I, M >= M_MIN I); the objective fixes the scale, so these
 #: only keep the solver off the boundary.
@@ -179,7 +180,7 @@ def design_h2(
         raise JaxobsError(f"treatment: expected 'young' or 'dmvt', got {treatment!r}")
     if not sigma >= 0:
         raise JaxobsError(f"sigma: expected a non-negative number, got {sigma!r}")
-    sys = embedding.system
+    sys = control_affine_system_of(embedding, "the H2 design")
     names = embedding.theta_names
     box = as_box(theta_bounds, names, "theta_bounds")
     n = sys.n_states

@@ -50,6 +50,7 @@ from jaxobs.design.polytope import (
     check_single_state_dependence,
     vertices,
 )
+from jaxobs.systems.base import control_affine_system_of
 
 #: Strictness margins of Theorem 1 "as printed" (P > 0, M > 0 as P >= p_min I, M >= m_min I).
 PRINTED_P_MIN = 1e-6
@@ -432,7 +433,7 @@ def design_nlpv(
     """
     check_positive("sigma", sigma)
     check_single_state_dependence(embedding.f_dependence)
-    sys = embedding.system
+    sys = control_affine_system_of(embedding, "the NLPV LMI design")
     names = embedding.theta_names
     box = as_box(theta_bounds, names, "theta_bounds")
     m, n = embedding.n_nonlinear, sys.n_states

@@ -55,7 +55,7 @@ from jaxobs.estimators._batching.run import SeedsLastEstimator, seeds_last_of
 from jaxobs.estimators.base import Estimator, StepOutput
 from jaxobs.estimators.integrate import SOLVERS, check_positive_int, propagate, tableau_for
 from jaxobs.estimators.linalg import small_inverse, stage
-from jaxobs.systems.base import ControlAffineSystem
+from jaxobs.systems.base import control_affine_system_of
 
 SCHEDULING = ("propagated", "hold")
 
@@ -81,10 +81,7 @@ def nlpv_config(dt: float, *, solver: str = "tsit5", substeps: int = 1,
 
 def check_design(embedding, design: Design) -> None:
     """Raise ``JaxobsError`` unless ``design`` fits ``embedding`` (sizes, C, theta, gains)."""
-    sys = embedding.system
-    if not isinstance(sys, ControlAffineSystem):
-        raise JaxobsError(f"embedding: the NLPV observer needs a control-affine system "
-                          f"(ControlAffineSystem), got a {type(sys).__name__}")
+    sys = control_affine_system_of(embedding, "the NLPV observer")
     n, p = sys.n_states, sys.n_outputs
     if not isinstance(design, Design):
         raise JaxobsError(f"design: expected a jaxobs.design.io.Design, got "

@@ -367,6 +367,17 @@ class QuasiLPVEmbedding(eqx.Module):
         return out
 
 
+def control_affine_system_of(embedding, needs: str) -> ControlAffineSystem:
+    """``embedding.system``, or a one-line ``JaxobsError`` (naming ``embedding`` and what ``needs``
+    it) when it is not a ``ControlAffineSystem`` (the NLPV observer and the LMI designs use its
+    drift and input matrix)."""
+    sys = embedding.system
+    if not isinstance(sys, ControlAffineSystem):
+        raise JaxobsError(f"embedding: {needs} needs a control-affine system "
+                          f"(ControlAffineSystem), got a {type(sys).__name__}")
+    return sys
+
+
 def check_callable_shape(name: str, fn: Callable, n: int, expected: tuple[int, ...]) -> None:
     """Raise ``JaxobsError`` unless ``fn`` maps an (n,) state to an array of ``expected`` shape
     (checked abstractly with ``jax.eval_shape``: nothing is computed)."""

@@ -1,15 +1,21 @@
 """The design on a system that is not the arm: no scheduling parameter (n_theta = 0) and
 several noise channels (q > 1), the shapes a user's own system brings."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxobs
+from jaxobs._validation import JaxobsError
 from jaxobs.bounds import empirical_bounds
+from jaxobs.design.baselines import design_dmvt
 from jaxobs.design.certificate import check_certificate, lmi_blocks
+from jaxobs.design.h2 import design_h2
 from jaxobs.design.io import load_design, save_design
 from jaxobs.design.nlpv_lmi import design_nlpv
+from jaxobs.systems.model import StateSpaceModel
 
 A = np.array([[0.0, 1.0], [-1.0, -0.5]])
 G = np.array([[0.0], [-2.0]])
@@ -43,3 +49,19 @@ def test_separate_noises_and_no_parameter_give_a_verified_design(pendulum, tmp_p
     save_design(d, tmp_path / "d.json")
     again = load_design(tmp_path / "d.json")
     assert again.theta_names == () and check_certificate(again, pendulum, trajectory=x)["verified"]
+
+
+@pytest.mark.parametrize("design, label", [
+    (lambda e: design_nlpv(e, {}, np.ones((1, 2))), "the NLPV LMI design"),
+    (lambda e: design_dmvt(e, {}, (np.zeros((1, 2)), np.ones((1, 2)))), "the DMVT LMI design"),
+    (lambda e: design_h2(e, {}, np.ones((1, 2))), "the H2 design"),
+])
+def test_designs_refuse_an_embedding_of_a_model_that_is_not_control_affine(pendulum, design,
+                                                                           label):
+    """The LMIs need the drift and input matrix of a ControlAffineSystem: a general
+    StateSpaceModel in the embedding is refused in one line naming the embedding."""
+    general = StateSpaceModel(lambda x, u: pendulum.system.vector_field(x, u), n_states=2,
+                              C=np.array([[1.0, 0.0]]))
+    with pytest.raises(JaxobsError, match=f"^embedding: {label} needs a control-affine system "
+                                          r"\(ControlAffineSystem\), got a StateSpaceModel$"):
+        design(dataclasses.replace(pendulum, system=general))
