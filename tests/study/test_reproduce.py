@@ -37,6 +37,17 @@ def quick_run(tmp_path_factory):
     return code, out
 
 
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """The SMALL study (sigma 0.01) run once in this process: the first of the re-run pair and
+    the one-device side of the two-device comparison (both ran this same study)."""
+    tmp = tmp_path_factory.mktemp("small")
+    cfg = tmp / "s.toml"
+    cfg.write_text(SMALL.format(sigma=0.01))
+    out = tmp / "a"
+    return main(["reproduce", "--config", str(cfg), "--out", str(out)]), cfg, out
+
+
 def test_quick_study_writes_every_output(quick_run):
     code, out = quick_run
     assert code == 0
@@ -66,11 +77,10 @@ def test_quick_study_writes_every_output(quick_run):
     assert "| EKF (continuous-time) | 8 |" in (out / "consistency.md").read_text()
 
 
-def test_rerun_gives_identical_numbers_and_failures_are_reported(tmp_path):
-    cfg = tmp_path / "s.toml"
-    cfg.write_text(SMALL.format(sigma=0.01))
-    a, b = tmp_path / "a", tmp_path / "b"
-    assert main(["reproduce", "--config", str(cfg), "--out", str(a)]) == 0
+def test_rerun_gives_identical_numbers_and_failures_are_reported(tmp_path, small_run):
+    code, cfg, a = small_run
+    b = tmp_path / "b"
+    assert code == 0
     assert main(["reproduce", "--config", str(cfg), "--out", str(b)]) == 0
     for ra, rb in zip(_table2(a), _table2(b), strict=True):
         assert ra["windows"] == rb["windows"]
@@ -86,15 +96,14 @@ def test_rerun_gives_identical_numbers_and_failures_are_reported(tmp_path):
     assert "infeasible" in t1
 
 
-def test_two_devices_give_the_same_numbers(tmp_path):
-    cfg = tmp_path / "s.toml"
-    cfg.write_text(SMALL.format(sigma=0.01))
-    one, two = tmp_path / "one", tmp_path / "two"
+def test_two_devices_give_the_same_numbers(tmp_path, small_run):
+    code, cfg, one = small_run
+    two = tmp_path / "two"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     proc = subprocess.run([sys.executable, "-m", "jaxobs", "reproduce", "--config", str(cfg),
                            "--out", str(two)], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    assert main(["reproduce", "--config", str(cfg), "--out", str(one)]) == 0
+    assert code == 0
     res2 = json.loads((two / "results.json").read_text())
     assert len(res2["devices"]) == 2
     for r1, r2 in zip(_table2(one), _table2(two), strict=True):
