@@ -81,3 +81,16 @@ def steps_for(dt: float, t_final: float, *, dt_name: str = "dt", t_name: str = "
             f"({t_final / dt:.6g} steps)"
         )
     return int(n)
+
+
+def device_array(value, dtype=np.float64):
+    """``value`` as a JAX array of ``dtype``: a tracer or a JAX array of that dtype as it is, any
+    other (host) value copied to the device. ``jnp.asarray`` of a host value compiles a small
+    program per new shape (~10-30 ms each on the CPU); a command building a scenario and a
+    filter made ~40 of them before its real work."""
+    import jax
+    import jax.numpy as jnp
+
+    if isinstance(value, jax.Array):
+        return value if value.dtype == dtype else jnp.asarray(value, dtype=dtype)
+    return jax.device_put(np.array(value, dtype=dtype, copy=True))

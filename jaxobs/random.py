@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxobs._validation import JaxobsError
+from jaxobs._validation import JaxobsError, device_array
 
 GENERATORS = ("philox", "threefry")  # philox: this module; threefry: jax.random (the old path)
 
@@ -56,8 +56,8 @@ def seed_key(seeds):
     if s.size and (s.min() < 0 or s.max() >= 2**48):
         raise JaxobsError(f"seeds: expected integers in [0, 2^48), got {s.min()}..{s.max()}")
     s = s.astype(np.uint64)
-    return (jnp.asarray((s & np.uint64(0xFFFFFFFF)).astype(np.uint32)),
-            jnp.asarray((s >> np.uint64(32)).astype(np.uint32)))
+    return (device_array(s & np.uint64(0xFFFFFFFF), np.uint32),
+            device_array(s >> np.uint64(32), np.uint32))
 
 
 def _horner(z, coeffs):

@@ -33,14 +33,20 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from jaxobs._validation import JaxobsError, check_choice, check_pd, check_shape, steps_for
+from jaxobs._validation import (
+    JaxobsError,
+    check_choice,
+    check_pd,
+    check_shape,
+    device_array,
+    steps_for,
+)
 from jaxobs.estimators.integrate import SCHEMES, check_positive_int, tableau_for, transition
 from jaxobs.systems.base import ControlAffineSystem
 from jaxobs.systems.model import StateSpaceModel, dynamics_of, is_discrete
@@ -105,7 +111,7 @@ class Scenario(eqx.Module):
             raise JaxobsError(f"system: expected a ControlAffineSystem or a StateSpaceModel, "
                               f"got {type(system).__name__}")
         n, q = system.n_states, system.n_noises
-        x0 = jnp.asarray(x0, dtype=jnp.float64)
+        x0 = device_array(x0)
         check_shape("x0", x0, (n,))
         steps_for(dt, t_final)
         check_choice("noise", noise, NOISE_CONVENTIONS)
@@ -127,7 +133,7 @@ class Scenario(eqx.Module):
         self.dt = float(dt)
         self.t_final = float(t_final)
         self.noise = noise
-        self.noise_cov = jnp.asarray(noise_cov)
+        self.noise_cov = device_array(noise_cov)
         self.noise_sqrt = _noise_sqrt(noise_cov)
         self.input = input if input is not None else zero_input(system.n_inputs)
         self.generator = generator
@@ -145,6 +151,13 @@ class Scenario(eqx.Module):
     def inputs(self) -> Float[Array, "N1 s"]:
         """u on the grid, (N+1, s)."""
         return jax.vmap(self.input)(self.times).reshape(self.n_steps + 1, self.system.n_inputs)
+
+
+@eqx.filter_jit
+def grid_of(scenario: Scenario) -> tuple[Array, Array]:
+    """``scenario.times`` (N+1,) and ``scenario.inputs()`` (N+1, s) as one compiled program
+    (outside a trace, each of their operations would compile one of its own)."""
+    return scenario.times, scenario.inputs()
 
 
 class Trajectory(NamedTuple):
@@ -203,7 +216,7 @@ def _noise_sqrt(cov) -> Array:
     """S with S S^T = cov, also for semidefinite cov (noise-free components)."""
     cov = np.asarray(cov)
     w, v = np.linalg.eigh(cov)
-    return jnp.asarray(v * np.sqrt(np.clip(w, 0, None)))
+    return device_array(v * np.sqrt(np.clip(w, 0, None)))
 
 
 def outputs_of(system, x, u):
@@ -253,6 +266,8 @@ def _simulate_one(scenario: Scenario, key, t, u, z=None):
         x_last, xs = jax.lax.scan(lambda x, uk: (f(x, uk), x), scenario.x0, u[:-1])
         x = jnp.concatenate([xs, x_last[None]], axis=0)
         return x, outputs_of(sys, x, u)
+    import diffrax  # here, not at the top: only the sde and none conventions use it
+
     if scenario.noise == "sde":
         brownian = diffrax.UnsafeBrownianPath(shape=(q,), key=k_proc)
         drift = diffrax.ODETerm(lambda s, x, args: f(x, scenario.input(s)))

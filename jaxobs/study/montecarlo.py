@@ -514,13 +514,13 @@ def fused_errors(estimator: str, scenario, chunk: int, windows, *, study=None, x
     from jaxobs.metrics import window_weights
     from jaxobs.parallel import shard_seeds
     from jaxobs.random import seed_key
-    from jaxobs.simulate import noise_maps
+    from jaxobs.simulate import grid_of, noise_maps
 
-    u = scenario.inputs()
+    t, u = grid_of(scenario)
     build = ESTIMATORS[estimator].prepare.build
     est, use_input, extra = build(scenario, u, study=study, **options)
     x0 = check_x0(est, np.zeros(est.n_states) if x0_hat is None else x0_hat)
-    w = window_weights(np.asarray(scenario.times), windows)
+    w = window_weights(np.asarray(t), windows)
     covering = next((i for i in range(w.shape[0]) if np.all(w[i] > 0)), None)
     maps = noise_maps(scenario)
     u_arg = u if use_input else None

@@ -31,7 +31,7 @@ import numpy as np
 from jax.tree_util import Partial
 from jaxtyping import Array, Float
 
-from jaxobs._validation import JaxobsError
+from jaxobs._validation import JaxobsError, device_array
 
 Monomial = tuple[int, ...]
 
@@ -105,17 +105,17 @@ class ControlAffineSystem(ModelSizes):
         input_names: Sequence[str] | None = None,
         name: str = "system",
     ):
-        C = jnp.asarray(C, dtype=jnp.float64)
+        C = device_array(C)
         if C.ndim != 2:
             raise JaxobsError(f"C: expected a (p, n) matrix, got shape {C.shape}")
         p, n = C.shape
         if E is None and D is None:  # separate process and measurement noise (Remark 1)
-            E = jnp.hstack([jnp.eye(n), jnp.zeros((n, p))])
-            D = jnp.hstack([jnp.zeros((p, n)), jnp.eye(p)])
+            E = np.hstack([np.eye(n), np.zeros((n, p))])
+            D = np.hstack([np.zeros((p, n)), np.eye(p)])
         elif E is None or D is None:
             raise JaxobsError("E, D: give both noise input maps or neither")
-        E = jnp.asarray(E, dtype=jnp.float64)
-        D = jnp.asarray(D, dtype=jnp.float64)
+        E = device_array(E)
+        D = device_array(D)
         if E.ndim == 1:
             E = E[:, None]
         if D.ndim == 1:

@@ -73,7 +73,9 @@ def arm_params(params=ArmParams()) -> ArmParams:
         from jaxobs._validation import JaxobsError
 
         raise JaxobsError(f"params: expected the 7 numbers p1..p7, got {len(params)}")
-    return ArmParams(*(jnp.asarray(v, dtype=jnp.float64) for v in params))
+    from jaxobs._validation import device_array
+
+    return ArmParams(*(device_array(v) for v in params))
 
 
 def two_link_arm(params: ArmParams = ArmParams(), noise: str = "separate") -> ControlAffineSystem:

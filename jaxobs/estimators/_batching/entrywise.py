@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxobs._fastpath.fusion import is_concrete
+from jaxobs._validation import device_array
 from jaxobs.estimators._batching import entries as B
 
 
@@ -230,7 +231,7 @@ def _apply(eqn, xs, n_seeds):
         return xs[1]
     if all(B.is_const(x) for x in xs):  # fold at trace time (concrete, also inside a trace)
         with jax.ensure_compile_time_eval():
-            return eqn.primitive.bind(*[jnp.asarray(x, v.aval.dtype)
+            return eqn.primitive.bind(*[device_array(x, v.aval.dtype)
                                         for x, v in zip(xs, eqn.invars, strict=True)],
                                       **eqn.params).item()
     args = [jnp.full((n_seeds,), x, v.aval.dtype) if B.is_const(x) else x
