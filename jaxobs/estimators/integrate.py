@@ -17,22 +17,30 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-import diffrax
 import jax
 import numpy as np
 
 from jaxobs._validation import JaxobsError
 from jaxobs.estimators.linalg import stage
 
+#: scheme name -> the name of its diffrax solver class (``solver_class``: diffrax is imported
+#: only when a tableau other than Euler's is read, which keeps it out of the CLI's start-up)
 SOLVERS = {
-    "euler": diffrax.Euler,
-    "heun": diffrax.Heun,
-    "midpoint": diffrax.Midpoint,
-    "ralston": diffrax.Ralston,
-    "bosh3": diffrax.Bosh3,
-    "tsit5": diffrax.Tsit5,
-    "dopri5": diffrax.Dopri5,
+    "euler": "Euler",
+    "heun": "Heun",
+    "midpoint": "Midpoint",
+    "ralston": "Ralston",
+    "bosh3": "Bosh3",
+    "tsit5": "Tsit5",
+    "dopri5": "Dopri5",
 }
+
+
+def solver_class(name: str):
+    """The diffrax solver class of the scheme ``name`` (a key of ``SOLVERS``)."""
+    import diffrax
+
+    return getattr(diffrax, SOLVERS[name])
 
 
 class Tableau(NamedTuple):
@@ -55,6 +63,8 @@ SCHEMES = (*SOLVERS, "rk4")
 
 def tableau_of(solver) -> Tableau:
     """The tableau of a diffrax explicit Runge-Kutta solver (``diffrax.Euler`` included)."""
+    import diffrax
+
     if isinstance(solver, diffrax.Euler):
         return EULER
     tab = getattr(solver, "tableau", None)
@@ -75,7 +85,9 @@ def tableau_for(name: str, label: str = "solver") -> Tableau:
         return RK4
     if name not in SOLVERS:
         raise JaxobsError(f"{label}: expected one of {', '.join(SCHEMES)}, got {name!r}")
-    return tableau_of(SOLVERS[name]())
+    if name == "euler":  # diffrax.Euler's (``tableau_of``), without importing diffrax
+        return EULER
+    return tableau_of(solver_class(name)())
 
 
 def check_positive_int(name: str, value) -> int:
