@@ -1,5 +1,3 @@
-import sys
+from jaxobs.cli import entry
 
-from jaxobs.cli import main
-
-sys.exit(main())
+entry()

@@ -117,5 +117,27 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def exit_now(code: int) -> None:
+    """End the process with ``code`` once a command has returned (its files written): flush
+    stdout and stderr, run the atexit handlers (``jax.distributed``'s shutdown, logging), then
+    skip the interpreter's teardown with ``os._exit``: freeing every module and JAX's compiled
+    programs one object at a time took 0.3-0.6 s of each ``jaxobs montecarlo`` run (measured),
+    and the operating system reclaims the memory at once."""
+    import atexit
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    atexit._run_exitfuncs()  # CPython's own exit path runs these first, too
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    os._exit(code)
+
+
+def entry() -> None:
+    """The ``jaxobs`` executable and ``python -m jaxobs``: ``main``, then ``exit_now``."""
+    exit_now(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
