@@ -34,17 +34,22 @@ from jaxobs._validation import JaxobsError, device_array
 GENERATORS = ("philox", "threefry")  # philox: this module; threefry: jax.random (the old path)
 
 _M = np.uint64(0xD256D193)  # Philox2x32 multiplier
+_M32 = np.uint32(0xD256D193)  # the same, for the low word (a uint32 product: mod 2^32)
 _W = np.uint32(0x9E3779B9)  # key increment (golden ratio)
 
 
 def philox2x32(key, counter, rounds: int = 10):
     """Philox2x32 of ``counter`` (2 uint32 arrays) under ``key`` (a uint32 array): 2 uint32
-    arrays, elementwise (broadcasting); ``rounds=10`` is the standard Philox2x32-10."""
+    arrays, elementwise (broadcasting); ``rounds=10`` is the standard Philox2x32-10.
+
+    The 64-bit product's high word comes from a uint64 multiply, its low word from a uint32
+    one (the same bits): taking both from the uint64 product kept XLA:CPU's loop from
+    vectorizing, 12.1 against 3.2 ns per (S,) entry here (process CPU time, 32,000 entries)."""
     k = jnp.asarray(key, jnp.uint32)
     c0, c1 = (jnp.asarray(c, jnp.uint32) for c in counter)
     for r in range(rounds):
-        prod = c0.astype(jnp.uint64) * _M
-        c0, c1 = (prod >> 32).astype(jnp.uint32) ^ k ^ c1, prod.astype(jnp.uint32)
+        high = ((c0.astype(jnp.uint64) * _M) >> 32).astype(jnp.uint32)
+        c0, c1 = high ^ k ^ c1, c0 * _M32
         if r < rounds - 1:
             k = k + _W
     return c0, c1
