@@ -46,9 +46,49 @@ def test_bounds_prints_json(tmp_path, capsys):
 def test_cli_errors_are_one_line(args, needle):
     proc = subprocess.run([sys.executable, "-m", "jaxobs", *args], capture_output=True,
                           text=True)
-    assert proc.returncode != 0
+    assert proc.returncode == 2  # through cli.exit_now (os._exit) as well as argparse's exit
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_entry_flushes_its_output_before_exit_now():
+    """The executable ends by ``exit_now`` (``os._exit``): what main printed to a pipe (block
+    buffered) still arrives whole, with main's exit status and the atexit handlers run."""
+    code = ("import atexit, sys\nfrom jaxobs import cli\n"
+            "atexit.register(lambda: print('atexit ran', file=sys.stderr))\n"
+            "cli.main = lambda: (print('result ' * 2000, end=''), 3)[1]\ncli.entry()\n"
+            "print('not reached')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 3
+    assert proc.stdout == "result " * 2000 and proc.stderr == "atexit ran\n"
+
+
+STARTUP = """
+import logging, sys
+import jax
+counts = []
+class Count(logging.Handler):
+    def emit(self, record):
+        counts.append(record.getMessage().startswith("Compiling"))
+logging.getLogger("jax").addHandler(Count())
+import jaxobs.cli, jaxobs.study.montecarlo
+from jaxobs.simulate import paper_scenario
+from jaxobs.study.montecarlo import filter_config
+with jax.log_compiles():
+    sc = paper_scenario(t_final=0.1)
+    filter_config(sc, None, None, None, None)
+print(sum(counts), "diffrax" in sys.modules)
+"""
+
+
+def test_startup_compiles_nothing_and_skips_diffrax():
+    """Building the paper scenario and the EKF's configuration compiles no program (jnp on host
+    constants compiles one per operation and shape: ~40 before a montecarlo run's real work),
+    and the montecarlo command's modules do not import diffrax. A fresh process: in this one
+    the small programs may already be compiled."""
+    proc = subprocess.run([sys.executable, "-c", STARTUP], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["0", "False"]
 
 
 def test_version_and_help_texts(capsys):
