@@ -17,6 +17,9 @@ the JSON all included) and prints, as medians:
   command's S x N seed-steps (ns per seed-step times seed-steps), and the ratio of the command's
   wall time to it (target <= 0.2).
 
+The command's time stage by stage (imports, set-up, compilation, passes, teardown):
+``benchmarks/montecarlo_stages.py``.
+
     python benchmarks/montecarlo.py [--seeds 4000] [--t-final 15] [--repeats 3] [--no-fuse]
 """
 

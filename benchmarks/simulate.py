@@ -17,7 +17,10 @@ bytes per seed-step costs here at all (page faults on new memory and the memory 
 materialising an array of ones of the same size). ``perf record`` of 25 such runs (after one
 compile): 50% of the samples in XLA's generated code, 17% in the kernel (page faults on the
 fresh result buffers, each above malloc's mmap threshold, and their unmapping), the rest mostly
-the compilation. The numpy baseline stores no trajectory.
+the compilation. The numpy baseline stores no trajectory. Since then the Philox product's low
+word is a uint32 multiply (``random.philox2x32``, the same bits): a Box-Muller pair from 23.1 to
+16.1 ns per seed (process CPU, interleaved, load average 6.4), three pairs per step; this
+script's philox line moved less than its noise under that load (181 -> 179 ns CPU).
 
     python benchmarks/simulate.py [--seeds 1000] [--repeats 3]
 """
