@@ -121,17 +121,26 @@ def exit_now(code: int) -> None:
     """End the process with ``code`` once a command has returned (its files written): flush
     stdout and stderr, run the atexit handlers (``jax.distributed``'s shutdown, logging), then
     skip the interpreter's teardown with ``os._exit``: freeing every module and JAX's compiled
-    programs one object at a time took 0.3-0.6 s of each ``jaxobs montecarlo`` run (measured),
+    programs one object at a time took 0.5-2.6 s wall (0.7 s CPU) of a ``jaxobs montecarlo``
+    run on the loaded 2-core machine, 0.1-0.3 s without it (``benchmarks/montecarlo_stages.py``),
     and the operating system reclaims the memory at once."""
     import atexit
     import os
 
-    for stream in (sys.stdout, sys.stderr):
-        stream.flush()
+    flush_standard_streams()
     atexit._run_exitfuncs()  # CPython's own exit path runs these first, too
-    for stream in (sys.stdout, sys.stderr):
-        stream.flush()
+    flush_standard_streams()
     os._exit(code)
+
+
+def flush_standard_streams() -> None:
+    """Flush stdout and stderr; a closed one or a broken pipe (``jaxobs ... | head``) is
+    skipped, as the interpreter's own exit would."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
 
 
 def entry() -> None:
