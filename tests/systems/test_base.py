@@ -75,3 +75,16 @@ def test_system_validation():
         ControlAffineSystem(lambda x: x, None, [[1.0, 0.0]], E=np.eye(3), D=np.zeros((1, 3)))
     with pytest.raises(JaxobsError, match="both"):
         ControlAffineSystem(lambda x: x, None, [[1.0, 0.0]], E=np.eye(2))
+
+
+def test_device_array_copies_host_values_and_keeps_tracers():
+    from jaxobs._validation import device_array
+
+    host = np.arange(6.0).reshape(2, 3)
+    dev = device_array(host)
+    host[0, 0] = 99.0  # the device copy is not a view of the caller's array
+    assert dev.dtype == jnp.float64 and float(dev[0, 0]) == 0.0
+    assert device_array([1, 2], np.uint32).dtype == jnp.uint32
+    same = jnp.ones(3)
+    assert device_array(same) is same
+    assert jax.jit(lambda v: device_array(v) * 2)(jnp.ones(2, jnp.float32)).dtype == jnp.float64
