@@ -44,7 +44,8 @@ def philox2x32(key, counter, rounds: int = 10):
 
     The 64-bit product's high word comes from a uint64 multiply, its low word from a uint32
     one (the same bits): taking both from the uint64 product kept XLA:CPU's loop from
-    vectorizing, 12.1 against 3.2 ns per (S,) entry here (process CPU time, 32,000 entries)."""
+    vectorizing, 9.5 against 4.7 ns per entry here (process CPU time, 32,000 entries,
+    interleaved, load average 6.4)."""
     k = jnp.asarray(key, jnp.uint32)
     c0, c1 = (jnp.asarray(c, jnp.uint32) for c in counter)
     for r in range(rounds):
