@@ -158,27 +158,35 @@ def extras_for(estimator: Estimator, y, n1: int, *, R=None, Q=None):
             y = jnp.where(mask, y, 0.0)
     out = [y, mask]
     for name, value, size in (("R", R, estimator.n_outputs), ("Q", Q, estimator.n_states)):
-        if value is None:
-            out.append(None)
-            continue
-        if name not in accepts:
+        if value is not None and name not in accepts:
             raise JaxobsError(f"{name}: {estimator.name} takes no per-sample {name}")
-        m = np.asarray(value, dtype=float)
-        if m.shape != (n1, size, size):
-            raise JaxobsError(f"{name}: expected shape ({n1}, {size}, {size}) (one per sample), "
-                              f"got {m.shape}")
-        if not np.allclose(m, np.swapaxes(m, 1, 2), rtol=1e-10, atol=1e-14):
-            raise JaxobsError(f"{name}: expected symmetric matrices, got an asymmetric one")
-        low = np.linalg.eigvalsh(m).min(axis=1)
-        scale = np.maximum(1.0, np.abs(m).max(axis=(1, 2)))
-        bad = low <= 0 if name == "R" else low < -1e-12 * scale
-        if np.any(bad):
-            k = int(np.argmax(bad))
-            kind = "positive definite" if name == "R" else "positive semidefinite"
-            raise JaxobsError(f"{name}: expected {kind} matrices, got {name}[{k}] with "
-                              f"eigenvalue {low[k]!r}")
-        out.append(jnp.asarray(m))
+        out.append(None if value is None
+                   else per_sample_covariances(name, value, n1, size, definite=name == "R"))
     return tuple(out)
+
+
+def per_sample_covariances(name: str, value, n1: int, size: int, *, definite: bool = True):
+    """``value`` (n1, size, size), one covariance per sample, as a float64 JAX array: checked
+    symmetric and positive definite (``definite``; else semidefinite) where it is concrete;
+    ``name`` heads the one-line error."""
+    shape = tuple(np.shape(value))
+    if shape != (n1, size, size):
+        raise JaxobsError(f"{name}: expected shape ({n1}, {size}, {size}) (one per sample), "
+                          f"got {shape}")
+    if isinstance(value, jax.core.Tracer):
+        return jnp.asarray(value, dtype=jnp.float64)
+    m = np.asarray(value, dtype=float)
+    if not np.allclose(m, np.swapaxes(m, 1, 2), rtol=1e-10, atol=1e-14):
+        raise JaxobsError(f"{name}: expected symmetric matrices, got an asymmetric one")
+    low = np.linalg.eigvalsh(m).min(axis=1)
+    scale = np.maximum(1.0, np.abs(m).max(axis=(1, 2)))
+    bad = low <= 0 if definite else low < -1e-12 * scale
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        kind = "positive definite" if definite else "positive semidefinite"
+        raise JaxobsError(f"{name}: expected {kind} matrices, got {name}[{k}] with "
+                          f"eigenvalue {low[k]!r}")
+    return jnp.asarray(m)
 
 
 def check_x0(estimator: Estimator, x0_hat):

@@ -66,7 +66,13 @@ from jaxobs.estimators._mhe_solvers import (
     point_nodes,
     window_cost,
 )
-from jaxobs.estimators.base import EstimateResult, Estimator, Observation, StepOutput
+from jaxobs.estimators.base import (
+    EstimateResult,
+    Estimator,
+    Observation,
+    StepOutput,
+    per_sample_covariances,
+)
 from jaxobs.estimators.integrate import SCHEMES, check_positive_int, tableau_for, transition
 from jaxobs.estimators.mhe_optax import SOLVERS, SolveInfo, SolverSpec, solve_window_warm
 from jaxobs.estimators.updates import measurement_update, output_function
@@ -619,9 +625,8 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
                          jnp.asarray(0, jnp.int32), x0_hat, jnp.zeros(system.n_inputs))
 
     def solve(st: _EstState, obs: Observation):
-        if obs.Q is not None and kk != 1:
-            raise JaxobsError(f"Q: a per-sample Q needs an MHE step of one sample (mhe_dt = the "
-                              f"sample time {meas_dt:g}), got mhe_dt {config.mhe_dt:g}")
+        if obs.Q is not None:
+            check_per_sample_q(config, meas_dt, kk == 1)
         mhe, x_hat, info = mhe_step(config, system, st.mhe, obs.y, obs.u, obs.mask, obs.R,
                                     obs.Q)
         return mhe, x_hat, MHEDiagnostics(info.iterations, info.cost, info.grad_norm,
@@ -753,24 +758,19 @@ def run_mhe_batched(
     else:
         y = jnp.asarray(y, dtype=jnp.float64)[:, idx]
     u = jnp.asarray(u, dtype=jnp.float64)[idx]
-    if Q is not None and idx.size != t.shape[0]:
-        raise JaxobsError(f"Q: a per-sample Q needs an MHE step of one sample (mhe_dt = the "
-                          f"sample time {_meas_dt(t):g}), got mhe_dt {config.mhe_dt:g}")
-    R, Q = (None if c is None else _per_sample_covariance(name, c, (t.shape[0], m, m))[idx]
+    if Q is not None:
+        check_per_sample_q(config, _meas_dt(t), idx.size == t.shape[0])
+    R, Q = (None if c is None else per_sample_covariances(name, c, t.shape[0], m)[idx]
             for name, c, m in (("R", R, p), ("Q", Q, n)))
     return _run_core(config, _ByIdentity(system), y, u, x0_hat, mask, R, Q)
 
 
-def _per_sample_covariance(name: str, c, shape):
-    """``c`` checked: of ``shape`` (N+1, m, m) and (if concrete) positive definite."""
-    check_shape(name, c, shape)
-    if _is_concrete(c):
-        low = np.linalg.eigvalsh(0.5 * (np.asarray(c) + np.swapaxes(np.asarray(c), 1, 2)))
-        if np.any(low.min(axis=1) <= 0):
-            k = int(np.argmax(low.min(axis=1) <= 0))
-            raise JaxobsError(f"{name}: expected positive definite matrices, got {name}[{k}] "
-                              f"with eigenvalue {low[k].min()!r}")
-    return jnp.asarray(c, dtype=jnp.float64)
+def check_per_sample_q(config: MHEConfig, meas_dt: float, one_sample: bool) -> None:
+    """Raise unless a per-sample Q can weight the MHE's intervals: ``one_sample``, each MHE
+    step one sample of ``meas_dt`` (Q_j is the covariance of the step from sample j)."""
+    if not one_sample:
+        raise JaxobsError(f"Q: a per-sample Q needs an MHE step of one sample (mhe_dt = the "
+                          f"sample time {meas_dt:g}), got mhe_dt {config.mhe_dt:g}")
 
 
 def noise_model_config(scenario, mhe_dt: float, **kw) -> MHEConfig:

@@ -778,10 +778,10 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
         k = y.shape[0]
         if k < chunk:  # pad to the compiled size
             y = jnp.concatenate([y, jnp.broadcast_to(y[-1:], (chunk - k,) + y.shape[1:])])
-        gaps = missing and bool(jnp.isnan(y).any())  # the mask only where there are gaps
-        mask = ~jnp.isnan(y) if gaps else None
-        res = jax.block_until_ready(run_jit(jnp.where(jnp.isnan(y), 0.0, y) if gaps else y,
-                                            mask))
+        nan = jnp.isnan(y) if missing else None
+        gaps = nan is not None and bool(nan.any())  # the mask only where there are gaps
+        res = jax.block_until_ready(run_jit(jnp.where(nan, 0.0, y) if gaps else y,
+                                            ~nan if gaps else None))
         diags.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:k], res.diagnostics))
         joined = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *diags)
         extra["convergence"] = convergence_statistics(joined)

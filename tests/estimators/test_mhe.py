@@ -29,6 +29,7 @@ from jaxobs.estimators.mhe import (
 from jaxobs.metrics import error_summary
 from jaxobs.simulate import paper_scenario, simulate
 from jaxobs.systems.two_link_arm import two_link_arm
+from tests.estimators.differences import central_differences
 
 assert jaxobs  # float64
 
@@ -203,9 +204,7 @@ def test_gradient_wrt_log_weights_matches_finite_differences(arrival):
 
     logw = jnp.log(jnp.array([100.0, 200.0, 1.0, 1.0]))
     g = jax.grad(loss)(logw)
-    eps = 1e-5
-    fd = np.array([(loss(logw.at[i].add(eps)) - loss(logw.at[i].add(-eps))) / (2 * eps)
-                   for i in range(4)])
+    fd = central_differences(loss, logw)
     if arrival == "ekf":  # the arrival weight is unused there
         assert float(g[0]) == 0.0 and abs(fd[0]) < 1e-8
     np.testing.assert_allclose(np.asarray(g), fd, rtol=2e-5, atol=1e-9)
@@ -324,9 +323,7 @@ def test_implicit_gradient_for_every_solver(moving_window, solver):
 
     p0 = jnp.zeros(4)
     jac = np.asarray(jax.jit(jax.jacfwd(x_star))(p0))
-    eps = 1e-5
-    fd = np.stack([(x_star(p0.at[i].add(eps)) - x_star(p0.at[i].add(-eps))) / (2 * eps)
-                   for i in range(4)], axis=-1)
+    fd = central_differences(x_star, p0)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
     assert np.all(np.abs(fd).max(axis=0) > 1e-4)  # every parameter moves the estimate
 

@@ -20,6 +20,7 @@ from jaxobs.estimators.mhe import (
     window_objective,
 )
 from jaxobs.simulate import paper_scenario, simulate
+from tests.estimators.differences import central_differences
 
 WV = np.array([[10.0, 3.0], [3.0, 5.0]])  # correlated: removing a row is not zeroing it
 GAPS = ((2, 1), (4, 0), (4, 1), (6, 0))  # (MHE sample, output): sample 4 has neither
@@ -230,9 +231,7 @@ def test_implicit_gradient_with_gaps_matches_finite_differences(gapped, gauss_ne
                                node_measurement_weights(jnp.asarray(WV), present), atol=1e-12)
     p0 = jnp.zeros(4)
     jac = np.asarray(jax.jit(jax.jacfwd(x_star))(p0))
-    eps = 1e-5
-    fd = np.stack([(x_star(p0.at[i].add(eps)) - x_star(p0.at[i].add(-eps))) / (2 * eps)
-                   for i in range(4)], axis=-1)
+    fd = central_differences(x_star, p0)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
     assert np.all(np.abs(fd[:, [0, 1, 3]]).max(axis=0) > 1e-4)  # they move the estimate
     assert np.all(jac[:, 2] == 0.0) and np.all(fd[:, 2] == 0.0)  # the missing y_6,0 does not
