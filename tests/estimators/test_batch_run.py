@@ -40,7 +40,16 @@ def reference(y, t, u, n=2):
     return out
 
 
-@pytest.mark.parametrize("n_time", [1, 5, 7, 8, 9, 23, 24])
+def test_block_size_takes_a_near_divisor_of_the_samples_else_the_chunk():
+    assert BR.block_size(5, 8) == (5, True)
+    assert BR.block_size(18, 8) == (9, True)  # 6 and 9 divide 18; 9 is nearer 8
+    assert BR.block_size(24, 8) == (8, True)
+    assert BR.block_size(23, 8) == (8, False)  # prime: the last block clamped
+    assert BR.block_size(2001, 128) == (87, True)
+    assert BR.block_size(15001, 128) == (128, False)
+
+
+@pytest.mark.parametrize("n_time", [1, 5, 7, 8, 9, 18, 23, 24])
 @pytest.mark.parametrize("with_input", [False, True])
 def test_blocks_equal_a_plain_loop(n_time, with_input):
     rng = np.random.default_rng(n_time)
@@ -49,7 +58,8 @@ def test_blocks_equal_a_plain_loop(n_time, with_input):
     t = np.arange(n_time) * 0.1 + 1.0
     u = rng.standard_normal((n_time, 1)) if with_input else None
     est = toy_estimator(p=p)
-    # chunk 8: one partial block, whole blocks, whole blocks plus a clamped last one
+    # chunk 8: one block, whole blocks (of 8 or of a near divisor: 9 for 18), blocks plus a
+    # clamped last one (23)
     xs, diag = BR._scan(est, jnp.zeros(2), jnp.asarray(y), None if u is None else jnp.asarray(u),
                         jnp.asarray(t), True, chunk=8)
     np.testing.assert_allclose(xs, reference(y, t, u), rtol=1e-14, atol=0)

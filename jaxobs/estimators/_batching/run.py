@@ -284,6 +284,21 @@ def seeds_last_of(est: Estimator, notes: tuple[str, ...] | None = None) -> Seeds
 TIME_CHUNK = 128
 
 
+def block_size(n_time: int, chunk: int = TIME_CHUNK) -> tuple[int, bool]:
+    """(steps per block of ``_scan``, whether they divide ``n_time`` = N+1): the divisor of
+    n_time in [chunk/2, 2 chunk] nearest to ``chunk`` where there is one (every block whole),
+    else ``chunk`` (the last block clamped; its write reads back the rows it keeps). At 1000
+    seeds x 2001 steps (87-step blocks against 128 with the clamped last one, in-process
+    interleaved A/B of process CPU, load 3-4): the NLPV observer 0.90-1.00 by the median and
+    0.94-0.97 by the minimum in four runs, the EKF 0.97 by both."""
+    if n_time <= chunk:
+        return n_time, True
+    near = [d for d in range(-(-chunk // 2), 2 * chunk + 1) if n_time % d == 0]
+    if not near:
+        return chunk, False
+    return min(near, key=lambda d: (abs(d - chunk), d)), True
+
+
 def _time_block(a, start, size: int, axis: int):
     """``size`` rows of ``a`` along ``axis`` from row ``start``."""
     idx = [0] * a.ndim
@@ -295,10 +310,13 @@ def _time_block(a, start, size: int, axis: int):
 
 def _write_block(buf, block, start, shift):
     """Write ``block`` (S, T, ...) into ``buf`` (S, N+1, ...) at rows ``start``.., keeping the
-    first ``shift`` rows that ``buf`` holds (the last block's overlap with the one before).
-    One in-place update: the transpose and the selection fuse into it."""
+    first ``shift`` rows that ``buf`` holds (the last block's overlap with the one before;
+    None: whole blocks, none kept). One in-place update: the transpose and the selection fuse
+    into it."""
     size = block.shape[1]
     idx = (0, start) + (0,) * (buf.ndim - 2)
+    if shift is None:
+        return jax.lax.dynamic_update_slice(buf, block, idx)
     old = jax.lax.dynamic_slice(buf, idx, (buf.shape[0], size, *buf.shape[2:]))
     keep_old = (jnp.arange(size) < shift).reshape((1, size) + (1,) * (buf.ndim - 2))
     return jax.lax.dynamic_update_slice(buf, jnp.where(keep_old, old, block), idx)
@@ -312,14 +330,14 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
 
     The step works on seeds-last arrays; the seeds-first input and output are transposed block
     by block (a block of a few steps stays in cache) instead of as whole arrays, which on
-    XLA:CPU cost about a sixth of an EKF run. N+1 need not be a multiple of ``chunk``: the last
-    block is read and written at the clamped start N+1-T, ``shift`` = k*T - start rows before
-    its first new step; step i of a block reads and writes row (i + shift) mod T of it (one
-    scalar index: no roll of the block), and the rows past the end (wrapped around, i >= T -
-    shift) are discarded.
+    XLA:CPU cost about a sixth of an EKF run. Blocks are of ``block_size(N+1, chunk)`` steps:
+    a divisor of N+1 where one is near ``chunk``. Otherwise the last block is read and written
+    at the clamped start N+1-T, ``shift`` = k*T - start rows before its first new step; step i
+    of a block reads and writes row (i + shift) mod T of it (one scalar index: no roll of the
+    block), and the rows past the end (wrapped around, i >= T - shift) are discarded.
     """
     n_seeds, n_time = y.shape[0], y.shape[1]
-    size = min(chunk, n_time)
+    size, whole = block_size(n_time, chunk)
     n_blocks = -(-n_time // size)
     state0 = est.init(x0_hat, n_seeds)
 
@@ -337,8 +355,8 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
 
     def body(carry, k):
         state, bufs, outs = carry
-        start = jnp.minimum(k * size, n_time - size)
-        shift = k * size - start
+        start = k * size if whole else jnp.minimum(k * size, n_time - size)
+        shift = 0 if whole else k * size - start
         obs = Observation(
             _time_block(t, start, size, 0),
             jnp.moveaxis(_time_block(y, start, size, 1), 0, -1),  # (T, p, S)
@@ -350,7 +368,7 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
 
         def inner(c, i):
             state, outs = c
-            row = (i + shift) % size
+            row = i if whole else (i + shift) % size
             ob = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(
                 a, row, keepdims=False), obs)
             state, out = block_step(state, ob)
@@ -360,7 +378,8 @@ def _scan(est: SeedsLastEstimator, x0_hat, y, u, t, keep_diagnostics: bool,
 
         (state, outs), _ = jax.lax.scan(inner, (state, outs), jnp.arange(size))
         bufs = jax.tree_util.tree_map(
-            lambda buf, o: _write_block(buf, jnp.moveaxis(o, -1, 0), start, shift), bufs, outs)
+            lambda buf, o: _write_block(buf, jnp.moveaxis(o, -1, 0), start,
+                                        None if whole else shift), bufs, outs)
         return (state, bufs, outs), None
 
     # the block's output rows: every row is written by one of the block's steps, so the
