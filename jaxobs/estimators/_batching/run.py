@@ -288,9 +288,11 @@ def block_size(n_time: int, chunk: int = TIME_CHUNK) -> tuple[int, bool]:
     """(steps per block of ``_scan``, whether they divide ``n_time`` = N+1): the divisor of
     n_time in [chunk/2, 2 chunk] nearest to ``chunk`` where there is one (every block whole),
     else ``chunk`` (the last block clamped; its write reads back the rows it keeps). At 1000
-    seeds x 2001 steps (87-step blocks against 128 with the clamped last one, in-process
-    interleaved A/B of process CPU, load 3-4): the NLPV observer 0.90-1.00 by the median and
-    0.94-0.97 by the minimum in four runs, the EKF 0.97 by both."""
+    seeds, process CPU per seed-step, interleaved in one process at load 3-4: 87-step whole
+    blocks against 128 with a clamped last one, N+1 = 2001 both, 0.90-1.00 of the time by the
+    median (NLPV observer, four runs), EKF 0.97; ``benchmarks/time_blocks.py`` (N+1 = 2001
+    against 2003) 0.94-1.02 by the median, 0.96-1.01 by the minimum (EKF, UKF, NLPV): a few
+    percent at most, at the edge of the noise here."""
     if n_time <= chunk:
         return n_time, True
     near = [d for d in range(-(-chunk // 2), 2 * chunk + 1) if n_time % d == 0]
