@@ -31,9 +31,11 @@ import argparse
 import os
 import time
 
+import jax
 import numpy as np
 
 import jaxobs  # noqa: F401
+from jaxobs.memory import keep_freed_memory
 from jaxobs.simulate import paper_scenario, simulate
 from jaxobs.systems.two_link_arm import ArmParams
 
@@ -62,7 +64,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--devices", type=int, default=os.cpu_count(),
+                    help="CPU devices for jaxobs (default: one per core); the seeds are split "
+                         "over them, one thread each")
+    ap.add_argument("--default-allocator", action="store_true",
+                    help="leave the C allocator as it is (default: jaxobs.memory."
+                         "keep_freed_memory, for both sides)")
     args = ap.parse_args()
+    # before JAX starts: its CPU device count and the allocator its threads use
+    jax.config.update("jax_num_cpu_devices", args.devices)
+    kept = not args.default_allocator and keep_freed_memory()
     scenarios = {g: paper_scenario(generator=g) for g in ("philox", "threefry")}
     for sc in scenarios.values():
         simulate(sc, args.seeds).x.block_until_ready()  # compile
@@ -90,6 +101,8 @@ def main() -> None:
     np_ns = med.pop("numpy") / (args.seeds * base_steps) * 1e9
     print(f"seeds={args.seeds} steps={n} (paper convention, float64); load average "
           f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end, {os.cpu_count()} CPUs")
+    print(f"jaxobs on {jax.device_count()} {jax.devices()[0].platform} device(s); allocator: "
+          f"{'freed buffers kept (keep_freed_memory)' if kept else 'default'}")
     for g, sec in med.items():
         ns = sec / (args.seeds * n) * 1e9
         print(f"jaxobs.simulate {g:8s}: wall {ns[0]:7.1f} ns/seed-step ({np_ns[0] / ns[0]:.2f}x "

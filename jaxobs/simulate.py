@@ -20,8 +20,9 @@ scenario runs the per-seed path (``_simulate_one`` under ``vmap``) with the same
 the arm's seeds-last path (``random.normal_block``).
 
 Random numbers (``Scenario.generator``): ``"philox"`` (the default) draws the paper convention's
-w_k from ``jaxobs.random`` (Philox4x32-10 keyed by (seed, step, draw), Box-Muller without libm
-calls), computed seeds-last in the same scan as the Euler recursion (``_paper_seeds_last``);
+w_k from ``jaxobs.random`` (Philox2x32-10 keyed by (seed, step, draw), Box-Muller without libm
+calls), computed seeds-last in the same scan as the Euler recursion (``paper_blocks``; with
+several local devices, e.g. ``jax_num_cpu_devices``, one share of the seeds per device);
 ``"threefry"`` is the earlier path, ``jax.random.normal(jax.random.PRNGKey(s), (N+1, q))`` per
 seed, kept to reproduce earlier numbers. The ``sde`` convention always uses threefry keys (diffrax's
 Brownian path takes a JAX key). Either way the same seed gives the same bits whatever the batch,
@@ -377,54 +378,63 @@ def euler_step(scenario: Scenario, maps, n_seeds: int) -> Callable:
 def _paper_seeds_last(scenario: Scenario, key, maps):
     """The paper convention with Philox draws: x, y seeds-first (S, N+1, n), (S, N+1, p).
 
-    One scan over blocks of ``NOISE_BLOCK`` steps: the block's draws (one complex (T, S) array per
-    pair, ``block_pairs``), T Euler steps on seeds-last states (n, S) (``euler_step``), and the
-    block's states and outputs written seeds-first into the result buffers. ``maps`` =
-    (E sqrt(cov), D sqrt(cov), C) as ``constant_rows``, so structural zeros cost nothing.
+    With several local devices and S a multiple of their count, each device simulates its share
+    of the seeds (``shard_map``; the numbers do not depend on the split); otherwise one device
+    runs them all (``paper_blocks``).
+    """
+    from jaxobs.parallel import seed_mesh
+
+    mesh = seed_mesh()
+    n_dev = mesh.devices.size
+    if n_dev == 1 or key[0].shape[0] % n_dev:
+        return paper_blocks(scenario, key, maps)
+    spec = jax.sharding.PartitionSpec("seeds")
+    return jax.shard_map(lambda k: paper_blocks(scenario, k, maps), mesh=mesh, in_specs=(spec,),
+                         out_specs=spec, check_vma=False)(key)
+
+
+def paper_blocks(scenario: Scenario, key, maps) -> tuple:
+    """x (S, N+1, n) and y (S, N+1, p) of the seeds of ``key`` (``random.seed_key``), traced.
+
+    One scan over blocks of T = ``NOISE_BLOCK`` steps: the block's draws (one complex (T, S) array
+    per pair, ``block_pairs``), T Euler steps on seeds-last states (n, S) (``euler_step``), and
+    the block's states and outputs transposed to (S, T, .) and written into the seeds-first
+    result buffers. When T does not divide N+1 the last block starts T steps before the end,
+    from the state stored there, and recomputes the steps it overlaps (the same operations on
+    the same draws: the same bits), so every block is a whole one. ``maps`` = (E sqrt(cov),
+    D sqrt(cov), C) as ``constant_rows``, so structural zeros cost nothing.
     """
     sys = scenario.system
     n_seeds = key[0].shape[0]
     n, p, q = sys.n_states, sys.n_outputs, sys.n_noises
     n1 = scenario.n_steps + 1
     T = min(NOISE_BLOCK, n1)
-    blocks = -(-n1 // T)
     u = scenario.inputs()
-    u = jnp.concatenate([u, jnp.broadcast_to(u[-1:], (blocks * T - n1, u.shape[1]))])
-    u = u.reshape(blocks, T, -1)
     step = euler_step(scenario, maps, n_seeds)
     tiled = block_keys(key, T)
 
-    def block(carry, inp):
+    def euler(x, inp):
+        zp, uk = inp
+        x_next, y = step(x, zp, uk)
+        return x_next, (x, y)
+
+    def block(carry, b):
         x, xs, ys = carry
-        b, ub = inp
-        pairs = [zp.reshape(T, n_seeds) for zp in block_pairs(tiled, b * T, -(-q // 2))]
-
-        def euler(x, inp):
-            zp, uk = inp
-            x_next, y = step(x, zp, uk)
-            return x_next, (x, y)
-
-        x, (xb, yb) = jax.lax.scan(euler, x, (pairs, ub))
         start = jnp.minimum(b * T, n1 - T)
-        xs, ys = (_write_block(buf, jnp.transpose(blk, (2, 0, 1)), start, b * T - start)
+        if n1 % T:  # the last block: its first state is stored, T - (N+1) % T steps back
+            stored = jax.lax.dynamic_index_in_dim(xs, start, axis=1, keepdims=False)
+            x = jnp.where(start < b * T, stored.T, x)
+        pairs = [zp.reshape(T, n_seeds) for zp in block_pairs(tiled, start, -(-q // 2))]
+        x, (xb, yb) = jax.lax.scan(euler, x, (pairs, jax.lax.dynamic_slice_in_dim(u, start, T)))
+        xs, ys = (jax.lax.dynamic_update_slice_in_dim(buf, jnp.transpose(blk, (2, 0, 1)), start,
+                                                      axis=1)
                   for buf, blk in ((xs, xb), (ys, yb)))
         return (x, xs, ys), None
 
     x0 = jnp.broadcast_to(scenario.x0[:, None], (n, n_seeds))
     bufs = (jnp.zeros((n_seeds, n1, n)), jnp.zeros((n_seeds, n1, p)))
-    (_, xs, ys), _ = jax.lax.scan(block, (x0, *bufs), (jnp.arange(blocks), u))
+    (_, xs, ys), _ = jax.lax.scan(block, (x0, *bufs), jnp.arange(-(-n1 // T)))
     return xs, ys
-
-
-def _write_block(buf, block, start, shift):
-    """Write ``block`` (S, T, .), steps b*T.., into ``buf`` (S, N+1, .) at ``start`` = b*T -
-    ``shift`` (clamped so the block fits; ``shift`` > 0 only for the last block): the block is
-    rolled by ``shift`` and the ``shift`` rows before b*T keep what ``buf`` holds."""
-    size = block.shape[1]
-    old = jax.lax.dynamic_slice_in_dim(buf, start, size, axis=1)
-    rolled = jnp.roll(block, shift, axis=1)
-    keep = (jnp.arange(size) < shift)[None, :, None]
-    return jax.lax.dynamic_update_slice_in_dim(buf, jnp.where(keep, old, rolled), start, axis=1)
 
 
 def noise_maps(scenario: Scenario) -> tuple:

@@ -1,3 +1,6 @@
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -46,6 +49,25 @@ def test_same_seed_same_bits_whatever_the_batch():
     np.testing.assert_array_equal(np.asarray(a.x[3:]), np.asarray(b.x))
     np.testing.assert_array_equal(np.asarray(a.y[3:]), np.asarray(b.y))
     assert not np.array_equal(np.asarray(a.x[0]), np.asarray(a.x[1]))
+
+
+def test_two_cpu_devices_each_simulate_half_the_seeds_with_the_same_bits(tmp_path):
+    """On two CPU devices the fast path runs one shard of the seeds per device (shard_map); the
+    result is split over both and equal bit for bit to one device's (201 samples: three whole
+    blocks and the overlapping last one)."""
+    code = ("import sys, jaxobs, jax, numpy as np\n"
+            "jax.config.update('jax_num_cpu_devices', 2)\n"
+            "from jaxobs.simulate import paper_scenario, simulate\n"
+            "tr = simulate(paper_scenario(t_final=0.2), [3, 4])\n"
+            "assert len(tr.x.sharding.device_set) == 2, tr.x.sharding\n"
+            "np.savez(sys.argv[1], x=tr.x, y=tr.y)\n")
+    out = tmp_path / "two.npz"
+    proc = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    one = simulate(paper_scenario(t_final=0.2), [3, 4])
+    two = np.load(out)
+    np.testing.assert_array_equal(two["x"], np.asarray(one.x))
+    np.testing.assert_array_equal(two["y"], np.asarray(one.y))
 
 
 def test_sde_convention_shapes_and_statistics():
