@@ -8,21 +8,30 @@ timed in wall-clock time and in process CPU time (the sum over the process's thr
 shared machine the CPU time ratio moves less with the load than the wall-clock one), and the
 load average is printed beside them.
 
-Where the time goes (issue 19, measured by removing one part at a time from the philox path,
-1000 seeds x 3000 steps, process CPU time on the 2-core machine under a load average of ~10):
-the Euler steps of the arm ~37 ns per seed-step, the normal draws (three Philox2x32-10 words
-and Box-Muller pairs per step) ~42, stacking each block's states ~20, and writing the
-seeds-first (S, N+1, n) and (S, N+1, p) results ~60, of which ~15-45 is what filling 48 fresh
-bytes per seed-step costs here at all (page faults on new memory and the memory bus, measured by
-materialising an array of ones of the same size). ``perf record`` of 25 such runs (after one
-compile): 50% of the samples in XLA's generated code, 17% in the kernel (page faults on the
-fresh result buffers, each above malloc's mmap threshold, and their unmapping), the rest mostly
-the compilation. The numpy baseline stores no trajectory. Since then the Philox product's low
-word is a uint32 multiply (``random.philox2x32``, the same bits): a Box-Muller pair from 23.1 to
-16.1 ns per seed (process CPU, interleaved, load average 6.4), three pairs per step; this
-script's philox line moved less than its noise under that load (181 -> 179 ns CPU).
+jaxobs runs on ``--devices`` CPU devices (default one per core, ``jax_num_cpu_devices``), so
+``simulate`` gives each device a share of the seeds (``shard_map``, one thread each; the same
+bits as one device), after ``jaxobs.memory.keep_freed_memory()`` on both sides
+(``--default-allocator``: without), so a repeat reuses the previous repeat's freed result buffers
+instead of faulting in 720 MB of fresh pages. The numpy baseline is one thread and stores no
+trajectory.
 
-    python benchmarks/simulate.py [--seeds 1000] [--repeats 3]
+Where the time goes (issue 19; one device, 1000 seeds x 3000 steps, process CPU time on the
+2-core machine at a load average of ~4, measured by removing one part at a time): the normal
+draws (three Philox2x32-10 words and Box-Muller pairs per step) ~40 ns per seed-step, the Euler
+steps of the arm ~31, storing the states and outputs ~35 (stacking x in each block's scan ~10-16
+of it, y ~3, the rest the transposes to seeds-first and the writes), and first touching the 48
+fresh bytes per seed-step of the results ~23 more with the default allocator (page faults: an
+array of ones of that size costs 36 ns per seed-step fresh, 4 reused; with transparent huge
+pages, ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``, 8). Block sizes from 32 to 512 steps, and
+writing the blocks in other layouts (per step, or transposed while stacked), were within the
+noise (+-5%) of the 64-step blocks. Two devices split the same CPU time over both cores: at a
+load of ~3.8, 74-91 ns per seed-step wall against 115-186 on one device (each run's two busy
+threads used about equal CPU time). The shard_map replaced the fast path's sharding by
+propagation from the seed keys, which on two devices took 2.2x the CPU time (232 against 104 ns
+per seed-step for the shard_map, both on two devices, 1000 seeds x 3000 steps, load ~4.8).
+
+    python benchmarks/simulate.py [--seeds 1000] [--repeats 3] [--devices N]
+                                  [--default-allocator]
 """
 
 from __future__ import annotations
