@@ -401,11 +401,13 @@ def paper_blocks(scenario: Scenario, key, maps) -> tuple:
 
     One scan over blocks of T = ``NOISE_BLOCK`` steps: the block's draws (one complex (T, S) array
     per pair, ``block_pairs``), T Euler steps on seeds-last states (n, S) (``euler_step``), and
-    the block's states and outputs transposed to (S, T, .) and written into the seeds-first
-    result buffers. When T does not divide N+1 the last block starts T steps before the end,
-    from the state stored there, and recomputes the steps it overlaps (the same operations on
-    the same draws: the same bits), so every block is a whole one. ``maps`` = (E sqrt(cov),
-    D sqrt(cov), C) as ``constant_rows``, so structural zeros cost nothing.
+    the block's states and outputs (stacked (T, .) into two block buffers carried from block to
+    block, which a scan's own stacking would zero every block) transposed to (S, T, .) and
+    written into the seeds-first result buffers. When T does not divide N+1 the last block
+    starts T steps before the end, from the state stored there, and recomputes the steps it
+    overlaps (the same operations on the same draws: the same bits), so every block is a whole
+    one. ``maps`` = (E sqrt(cov), D sqrt(cov), C) as ``constant_rows``, so structural zeros
+    cost nothing.
     """
     sys = scenario.system
     n_seeds = key[0].shape[0]
@@ -416,27 +418,31 @@ def paper_blocks(scenario: Scenario, key, maps) -> tuple:
     step = euler_step(scenario, maps, n_seeds)
     tiled = block_keys(key, T)
 
-    def euler(x, inp):
-        zp, uk = inp
+    def euler(carry, inp):
+        x, xb, yb = carry
+        zp, uk, k = inp
         x_next, y = step(x, zp, uk)
-        return x_next, (x, y)
+        return (x_next, *(jax.lax.dynamic_update_index_in_dim(buf, v, k, 0)
+                          for buf, v in ((xb, x), (yb, y)))), None
 
     def block(carry, b):
-        x, xs, ys = carry
+        x, xs, ys, xb, yb = carry
         start = jnp.minimum(b * T, n1 - T)
         if n1 % T:  # the last block: its first state is stored, T - (N+1) % T steps back
             stored = jax.lax.dynamic_index_in_dim(xs, start, axis=1, keepdims=False)
             x = jnp.where(start < b * T, stored.T, x)
         pairs = [zp.reshape(T, n_seeds) for zp in block_pairs(tiled, start, -(-q // 2))]
-        x, (xb, yb) = jax.lax.scan(euler, x, (pairs, jax.lax.dynamic_slice_in_dim(u, start, T)))
+        ub = jax.lax.dynamic_slice_in_dim(u, start, T)
+        (x, xb, yb), _ = jax.lax.scan(euler, (x, xb, yb), (pairs, ub, jnp.arange(T)))
         xs, ys = (jax.lax.dynamic_update_slice_in_dim(buf, jnp.transpose(blk, (2, 0, 1)), start,
                                                       axis=1)
                   for buf, blk in ((xs, xb), (ys, yb)))
-        return (x, xs, ys), None
+        return (x, xs, ys, xb, yb), None
 
     x0 = jnp.broadcast_to(scenario.x0[:, None], (n, n_seeds))
     bufs = (jnp.zeros((n_seeds, n1, n)), jnp.zeros((n_seeds, n1, p)))
-    (_, xs, ys), _ = jax.lax.scan(block, (x0, *bufs), jnp.arange(-(-n1 // T)))
+    blocks = (jnp.zeros((T, n, n_seeds)), jnp.zeros((T, p, n_seeds)))
+    (_, xs, ys, _, _), _ = jax.lax.scan(block, (x0, *bufs, *blocks), jnp.arange(-(-n1 // T)))
     return xs, ys
 
 
