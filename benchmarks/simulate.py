@@ -30,14 +30,16 @@ threads used about equal CPU time). The shard_map replaced the fast path's shard
 propagation from the seed keys, which on two devices took 2.2x the CPU time (232 against 104 ns
 per seed-step for the shard_map, both on two devices, 1000 seeds x 3000 steps, load ~4.8).
 
-Figures of this script (philox line, 1000 seeds x 15000 steps, wall; load average 1.0-1.6 at
-the time, most of it this script): 2 devices 58.6 ns per seed-step (3.46x numpy's 202.8; 5
-repeats) and 65.0 (3.24x; 3 repeats); ``--devices 1`` 90.5 (2.11x); the branch point before the
-device split, same conditions, 113.8 (1.64x). ``--default-allocator`` on 2 devices, load 2.0-2.6:
-136.6 (1.38x: every repeat faults in its 720 MB afresh, both threads at once); the same with
-``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` in the environment (transparent huge pages for
-malloc's large blocks), load 3.1-3.4: 101.3 (2.45x). Under a load of ~3 the 2-device line
-ranged 1.7x-3.3x from run to run.
+Figures of this script (philox line, 1000 seeds x 15000 steps, wall, median of 3; load average
+1.5-1.8 at the time, most of it this script): 2 devices 44.3 ns per seed-step (4.41x numpy's
+195.0) and 48.1 (3.92x); ``--devices 1`` 91.5 (2.35x); the branch point before the device
+split, same conditions, 130.0 (1.52x); ``--default-allocator`` on 2 devices 86.7 (2.36x: every
+repeat faults in its 720 MB afresh, both threads at once). With the threefry runs left out of
+the loop, 40.8 (4.70x, 5 repeats): a threefry run before each philox repeat costs it ~7 ns.
+Earlier, before the block buffers were carried (``simulate.paper_blocks``), at load 2.0-3.4:
+``--default-allocator`` 136.6 (1.38x), and the same with transparent huge pages for malloc's
+large blocks (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` in the environment) 101.3 (2.45x).
+Under a load of ~3 the 2-device line ranged 1.7x-3.3x from run to run.
 
     python benchmarks/simulate.py [--seeds 1000] [--repeats 3] [--devices N]
                                   [--default-allocator]
