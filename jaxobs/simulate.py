@@ -441,8 +441,8 @@ def paper_blocks(scenario: Scenario, key, maps) -> tuple:
 
     x0 = jnp.broadcast_to(scenario.x0[:, None], (n, n_seeds))
     bufs = (jnp.zeros((n_seeds, n1, n)), jnp.zeros((n_seeds, n1, p)))
-    blocks = (jnp.zeros((T, n, n_seeds)), jnp.zeros((T, p, n_seeds)))
-    (_, xs, ys, _, _), _ = jax.lax.scan(block, (x0, *bufs, *blocks), jnp.arange(-(-n1 // T)))
+    stacks = (jnp.zeros((T, n, n_seeds)), jnp.zeros((T, p, n_seeds)))  # one block's x, y
+    (_, xs, ys, _, _), _ = jax.lax.scan(block, (x0, *bufs, *stacks), jnp.arange(-(-n1 // T)))
     return xs, ys
 
 
