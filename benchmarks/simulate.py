@@ -8,21 +8,41 @@ timed in wall-clock time and in process CPU time (the sum over the process's thr
 shared machine the CPU time ratio moves less with the load than the wall-clock one), and the
 load average is printed beside them.
 
-Where the time goes (issue 19, measured by removing one part at a time from the philox path,
-1000 seeds x 3000 steps, process CPU time on the 2-core machine under a load average of ~10):
-the Euler steps of the arm ~37 ns per seed-step, the normal draws (three Philox2x32-10 words
-and Box-Muller pairs per step) ~42, stacking each block's states ~20, and writing the
-seeds-first (S, N+1, n) and (S, N+1, p) results ~60, of which ~15-45 is what filling 48 fresh
-bytes per seed-step costs here at all (page faults on new memory and the memory bus, measured by
-materialising an array of ones of the same size). ``perf record`` of 25 such runs (after one
-compile): 50% of the samples in XLA's generated code, 17% in the kernel (page faults on the
-fresh result buffers, each above malloc's mmap threshold, and their unmapping), the rest mostly
-the compilation. The numpy baseline stores no trajectory. Since then the Philox product's low
-word is a uint32 multiply (``random.philox2x32``, the same bits): a Box-Muller pair from 23.1 to
-16.1 ns per seed (process CPU, interleaved, load average 6.4), three pairs per step; this
-script's philox line moved less than its noise under that load (181 -> 179 ns CPU).
+jaxobs runs on ``--devices`` CPU devices (default one per core, ``jax_num_cpu_devices``), so
+``simulate`` gives each device a share of the seeds (``shard_map``, one thread each; the same
+bits as one device), after ``jaxobs.memory.keep_freed_memory()`` on both sides
+(``--default-allocator``: without), so a repeat reuses the previous repeat's freed result buffers
+instead of faulting in 720 MB of fresh pages. The numpy baseline is one thread and stores no
+trajectory.
 
-    python benchmarks/simulate.py [--seeds 1000] [--repeats 3]
+Where the time goes (issue 19; one device, 1000 seeds x 3000 steps, process CPU time on the
+2-core machine at a load average of ~4, measured by removing one part at a time): the normal
+draws (three Philox2x32-10 words and Box-Muller pairs per step) ~40 ns per seed-step, the Euler
+steps of the arm ~31, storing the states and outputs ~35 (stacking x in each block's scan ~10-16
+of it, y ~3, the rest the transposes to seeds-first and the writes), and first touching the 48
+fresh bytes per seed-step of the results ~23 more with the default allocator (page faults: an
+array of ones of that size costs 36 ns per seed-step fresh, 4 reused; with transparent huge
+pages, ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``, 8). Block sizes from 32 to 512 steps, and
+writing the blocks in other layouts (per step, or transposed while stacked), were within the
+noise (+-5%) of the 64-step blocks. Two devices split the same CPU time over both cores: at a
+load of ~3.8, 74-91 ns per seed-step wall against 115-186 on one device (each run's two busy
+threads used about equal CPU time). The shard_map replaced the fast path's sharding by
+propagation from the seed keys, which on two devices took 2.2x the CPU time (232 against 104 ns
+per seed-step for the shard_map, both on two devices, 1000 seeds x 3000 steps, load ~4.8).
+
+Figures of this script (philox line, 1000 seeds x 15000 steps, wall, median of 3; load average
+1.5-1.8 at the time, most of it this script): 2 devices 44.3 ns per seed-step (4.41x numpy's
+195.0) and 48.1 (3.92x); ``--devices 1`` 91.5 (2.35x); the branch point before the device
+split, same conditions, 130.0 (1.52x); ``--default-allocator`` on 2 devices 86.7 (2.36x: every
+repeat faults in its 720 MB afresh, both threads at once). With the threefry runs left out of
+the loop, 40.8 (4.70x, 5 repeats): a threefry run before each philox repeat costs it ~7 ns.
+Earlier, before the block buffers were carried (``simulate.paper_blocks``), at load 2.0-3.4:
+``--default-allocator`` 136.6 (1.38x), and the same with transparent huge pages for malloc's
+large blocks (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` in the environment) 101.3 (2.45x).
+Under a load of ~3 the 2-device line ranged 1.7x-3.3x from run to run.
+
+    python benchmarks/simulate.py [--seeds 1000] [--repeats 3] [--devices N]
+                                  [--default-allocator]
 """
 
 from __future__ import annotations
@@ -31,9 +51,11 @@ import argparse
 import os
 import time
 
+import jax
 import numpy as np
 
 import jaxobs  # noqa: F401
+from jaxobs.memory import keep_freed_memory
 from jaxobs.simulate import paper_scenario, simulate
 from jaxobs.systems.two_link_arm import ArmParams
 
@@ -62,7 +84,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--devices", type=int, default=os.cpu_count(),
+                    help="CPU devices for jaxobs (default: one per core); the seeds are split "
+                         "over them, one thread each")
+    ap.add_argument("--default-allocator", action="store_true",
+                    help="leave the C allocator as it is (default: jaxobs.memory."
+                         "keep_freed_memory, for both sides)")
     args = ap.parse_args()
+    # before JAX starts: its CPU device count and the allocator its threads use
+    jax.config.update("jax_num_cpu_devices", args.devices)
+    kept = not args.default_allocator and keep_freed_memory()
     scenarios = {g: paper_scenario(generator=g) for g in ("philox", "threefry")}
     for sc in scenarios.values():
         simulate(sc, args.seeds).x.block_until_ready()  # compile
@@ -90,6 +121,8 @@ def main() -> None:
     np_ns = med.pop("numpy") / (args.seeds * base_steps) * 1e9
     print(f"seeds={args.seeds} steps={n} (paper convention, float64); load average "
           f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end, {os.cpu_count()} CPUs")
+    print(f"jaxobs on {jax.device_count()} {jax.devices()[0].platform} device(s); allocator: "
+          f"{'freed buffers kept (keep_freed_memory)' if kept else 'default'}")
     for g, sec in med.items():
         ns = sec / (args.seeds * n) * 1e9
         print(f"jaxobs.simulate {g:8s}: wall {ns[0]:7.1f} ns/seed-step ({np_ns[0] / ns[0]:.2f}x "
