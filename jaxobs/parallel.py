@@ -1,8 +1,12 @@
 """Spreading the seed axis over devices with ``jax.sharding``.
 
 Seeds are independent, so a batch (S, ...) is split along its first axis over a 1-d device mesh
-named ``"seeds"``; ``jit`` then runs each device's share of a vmapped computation and the numbers
-do not depend on the device count. On one device these functions are the identity.
+named ``"seeds"``; ``jit`` then runs each device's share of a vmapped computation, and
+``per_device`` each device's share of a seeds-last scan (the truth simulation, the Monte Carlo
+passes), with numbers that do not depend on the device count beyond the last bit. On one device
+these functions are the identity. On the CPU backend ``jaxobs simulate`` and ``jaxobs
+montecarlo`` give JAX one CPU device per core (``use_cpu_devices``, ``--cpu-devices``): XLA:CPU
+otherwise runs these scans on one core.
 
 Across processes (hosts, or several processes on one host): ``initialize`` starts
 ``jax.distributed`` from explicit flags (coordinator, process count and id) or from a cluster's
@@ -64,6 +68,73 @@ def seed_sharding(n_seeds: int, mesh: Mesh | None = None) -> NamedSharding | Non
 
 def device_count() -> int:
     return jax.local_device_count()
+
+
+def per_device(fn, *seed_args):
+    """``fn(*seed_args)``, each local device running ``fn`` on its share of the seeds: every
+    array leaf of ``seed_args`` has a leading seed axis S, and ``fn`` returns seeds-first arrays
+    (S, ...). With several local devices whose count divides S this is a ``shard_map`` over
+    ``seed_mesh`` (anything ``fn`` closes over is the same on every device), so the devices work
+    at once; otherwise ``fn(*seed_args)`` as it is. For use inside ``jit``.
+
+    Why not ``jit`` with sharded inputs alone: on two XLA:CPU devices (jax 0.10.2) the
+    partitioner's version of the seeds-last scans (the truth simulation, the fused Monte Carlo
+    pass) took 2.1-2.2x the CPU time of one device, the ``shard_map`` one about the same as one
+    device (benchmarks/simulate.py docstring)."""
+    mesh = seed_mesh()
+    n_dev = mesh.devices.size
+    sizes = {a.shape[0] for a in jax.tree_util.tree_leaves(seed_args)}
+    if n_dev == 1 or len(sizes) != 1 or sizes.pop() % n_dev:
+        return fn(*seed_args)
+    spec = PartitionSpec("seeds")
+    return jax.shard_map(fn, mesh=mesh, in_specs=(spec,) * len(seed_args), out_specs=spec,
+                         check_vma=False)(*seed_args)
+
+
+def add_cpu_devices_argument(p) -> None:
+    """The --cpu-devices flag of ``use_cpu_devices`` on an argparse parser."""
+    p.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                   help="on the CPU backend, split the seeds over N JAX CPU devices, each "
+                        "running its share on its own thread (default: one per core this "
+                        "process may use; 1 when running as several processes). The numbers do "
+                        "not depend on it beyond the last bit (as with --chunk: a batch's size "
+                        "can change how XLA rounds an entry)")
+
+
+def use_cpu_devices(requested: int | None, several_processes: bool = False) -> int | None:
+    """Give JAX ``requested`` CPU devices (``jax_num_cpu_devices``) before its backend starts;
+    returns the count set, or None where it is left alone.
+
+    ``requested`` None: one per core of ``os.sched_getaffinity`` (1 when ``several_processes``),
+    and left alone where the user chose already (``jax_num_cpu_devices`` or
+    ``--xla_force_host_platform_device_count`` set), on another platform, or once JAX runs.
+    Raises ``JaxobsError`` for a count below 1, or an explicit count JAX can no longer take."""
+    from jaxobs._validation import JaxobsError
+
+    if requested is not None and (isinstance(requested, bool) or requested < 1):
+        raise JaxobsError(f"--cpu-devices: expected a positive integer, got {requested!r}")
+    if not _cpu_platform():
+        return None
+    if requested is None:
+        chosen = (jax.config.jax_num_cpu_devices > 0
+                  or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""))
+        if chosen:
+            return None
+        requested = 1 if several_processes else len(os.sched_getaffinity(0))
+        try:
+            jax.config.update("jax_num_cpu_devices", requested)
+        except RuntimeError:  # JAX already runs (e.g. main() called in a running program)
+            return None
+        return requested
+    try:
+        jax.config.update("jax_num_cpu_devices", requested)
+    except RuntimeError:
+        if jax.local_device_count() == requested:
+            return requested
+        raise JaxobsError(f"--cpu-devices: JAX already runs in this process on "
+                          f"{jax.local_device_count()} device(s); {requested} must be set "
+                          "before its first computation") from None
+    return requested
 
 
 #: environment variables that say this process is one task of a multi-process job

@@ -374,26 +374,13 @@ def euler_step(scenario: Scenario, maps, n_seeds: int) -> Callable:
     return step
 
 
-def over_devices(fn: Callable, key):
-    """``fn(key)`` for a ``random.seed_key`` key of S seeds, fn returning seeds-first arrays
-    (S, ...): with several local devices whose count divides S, each device runs fn on its share
-    of the seeds (``shard_map`` over ``parallel.seed_mesh``; anything fn closes over is the same
-    on every device), so the devices work at once; otherwise fn(key) as it is. Inside a trace."""
-    from jaxobs.parallel import seed_mesh
-
-    mesh = seed_mesh()
-    n_dev = mesh.devices.size
-    if n_dev == 1 or key[0].shape[0] % n_dev:
-        return fn(key)
-    spec = jax.sharding.PartitionSpec("seeds")
-    return jax.shard_map(fn, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)(key)
-
-
 @eqx.filter_jit
 def _paper_seeds_last(scenario: Scenario, key, maps):
     """The paper convention with Philox draws: x, y seeds-first (S, N+1, n), (S, N+1, p), each
-    device simulating its share of the seeds (``over_devices``, ``paper_blocks``)."""
-    return over_devices(lambda k: paper_blocks(scenario, k, maps), key)
+    device simulating its share of the seeds (``parallel.per_device``, ``paper_blocks``)."""
+    from jaxobs.parallel import per_device
+
+    return per_device(lambda k: paper_blocks(scenario, k, maps), key)
 
 
 def paper_blocks(scenario: Scenario, key, maps) -> tuple:

@@ -99,3 +99,44 @@ def test_initialize_flags():
         initialize("127.0.0.1:1234", 2, 2)
     with pytest.raises(JaxobsError, match="--coordinator: expected HOST:PORT"):
         initialize("localhost", 2, 0)
+
+
+def test_cpu_devices_split_the_seeds_with_the_same_bits(tmp_path):
+    """--cpu-devices 2: each chunk's 16 seeds run 8 per device, fused (ekf) and not (--no-fuse,
+    the seeds-last runner under parallel.per_device); per-seed errors equal to one device's
+    to the last bit (as with --chunk, a device's batch of 8 seeds can round one entry of 64
+    differently from a batch of 16)."""
+    mc = ["montecarlo", "--estimator", "ekf", "--seeds", "16", "--chunk", "16", "--t-final", "0.1"]
+    code = ("import sys\nfrom jaxobs.cli import main\n"
+            f"a = {mc!r} + ['--cpu-devices', '2', '--out', sys.argv[1] + '/f.json', "
+            "'--save-per-seed', sys.argv[1] + '/f.npz']\n"
+            "assert main(a) == 0\n"
+            "assert main([*a[:-4], '--no-fuse', '--out', sys.argv[1] + '/n.json', "
+            "'--save-per-seed', sys.argv[1] + '/n.npz']) == 0\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
+                          text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert proc.returncode == 0, proc.stderr
+    for name, extra in (("f", []), ("n", ["--no-fuse"])):
+        assert main([*mc, *extra, "--out", str(tmp_path / f"one{name}.json"),
+                     "--save-per-seed", str(tmp_path / f"one{name}.npz")]) == 0
+        two = json.loads((tmp_path / f"{name}.json").read_text())
+        assert two["local_devices"] == 2
+        assert json.loads((tmp_path / f"one{name}.json").read_text())["local_devices"] == 1
+        np.testing.assert_allclose(np.load(tmp_path / f"{name}.npz")["errors"],
+                                   np.load(tmp_path / f"one{name}.npz")["errors"],
+                                   rtol=4e-16, atol=0)
+
+
+def test_cpu_devices_refusals(tmp_path):
+    from jaxobs.parallel import use_cpu_devices
+
+    for bad in (0, -2, True):
+        with pytest.raises(JaxobsError, match=r"--cpu-devices: expected a positive integer"):
+            use_cpu_devices(bad)
+    assert use_cpu_devices(None) is None  # JAX already runs here: left as it is
+    assert use_cpu_devices(1) == 1  # what it runs on
+    with pytest.raises(JaxobsError, match=r"--cpu-devices: JAX already runs .* 1 device"):
+        use_cpu_devices(3)
+    assert main(["montecarlo", "--estimator", "ekf", "--cpu-devices", "0",
+                 "--out", str(tmp_path / "mc.json")]) == 2
+    assert not (tmp_path / "mc.json").exists()

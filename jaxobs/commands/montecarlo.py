@@ -7,9 +7,11 @@
 
 The JSON holds estimator, seeds, dt, t_final, noise, noise_maps, windows ({"0-15": {mean, std,
 median}, ...}: per-state L2 errors over seeds), diverged (count), wall_seconds, ns_per_seed_step,
-and the estimator's settings (nlpv: "design", with the noise maps it was solved for and the
-certificate's verdict on this run's truth; mhe: "mhe", with its weighting). Every estimator runs
-on the same truth by default: separate process and measurement noise (--noise-maps separate).
+local_devices (each chunk's seeds split over them: ``--cpu-devices``, default one CPU device
+per core), and the estimator's settings (nlpv: "design", with the noise maps it was solved
+for and the certificate's verdict on this run's truth; mhe: "mhe", with its weighting). Every
+estimator runs on the same truth by default: separate process and measurement noise
+(--noise-maps separate).
 Without --design, nlpv runs the default design solved for the run's noise maps
 (``jaxobs.study.montecarlo.default_design``; about 20 s). A --design file is re-verified on this
 run's truth; an unverified one, or one solved for other noise maps or another system, is refused
@@ -40,7 +42,7 @@ from jaxobs.commands._common import (
 
 
 def add_arguments(p):
-    from jaxobs.parallel import add_process_arguments
+    from jaxobs.parallel import add_cpu_devices_argument, add_process_arguments
     from jaxobs.study.montecarlo import DEFAULT_CHUNK, ESTIMATORS
 
     p.add_argument("--estimator", required=True, choices=sorted(ESTIMATORS),
@@ -82,6 +84,7 @@ def add_arguments(p):
                         "(the JSON then times each) instead of one fused pass (ekf, ekf-cd, ukf, "
                         "iekf on paper noise); the numbers agree to rounding")
     add_process_arguments(p)
+    add_cpu_devices_argument(p)
     p.add_argument("--out", required=True, help="output JSON file")
 
 
@@ -158,11 +161,14 @@ def initial_state_options(args, n: int) -> dict:
 def run(args) -> int:
     from jaxobs._validation import JaxobsError, check_positive
     from jaxobs.design.io import load_design, write_json_atomic
-    from jaxobs.parallel import initialize
+    from jaxobs.parallel import cluster_detected, initialize, use_cpu_devices
     from jaxobs.study.designs import DEFAULT_DESIGN_LABEL, default_design
     from jaxobs.study.montecarlo import check_mhe_horizon, check_size, default_windows, montecarlo
 
-    # before any JAX computation: jax.distributed must start before the backends
+    # before any JAX computation: the CPU device count and jax.distributed are set before the
+    # backends start
+    several = (args.num_processes or 1) > 1 or (args.coordinator is None and cluster_detected())
+    use_cpu_devices(args.cpu_devices, several)
     distributed = initialize(args.coordinator, args.num_processes, args.process_id)
     out = check_writable(args.out)
     per_seed_out = (check_writable(args.save_per_seed, "--save-per-seed")
@@ -225,6 +231,7 @@ def run(args) -> int:
         result["per_seed_file"] = str(per_seed_out)
     if design_source is not None:
         result.setdefault("design", {})["source"] = design_source
+    result["local_devices"] = jax.local_device_count()
     write_json_atomic(out, result)
     last = list(result["windows"])[-1]
     med = ", ".join(f"{v:.4f}" for v in result["windows"][last]["median"])

@@ -15,13 +15,18 @@ from jaxobs.commands._common import (
 
 
 def add_arguments(p):
+    from jaxobs.parallel import add_cpu_devices_argument
+
     add_scenario_arguments(p)
     p.add_argument("--out", default="simulation.npz", help="output .npz (arrays t, x, y, u)")
+    add_cpu_devices_argument(p)
 
 
 def run(args) -> int:
+    from jaxobs.parallel import use_cpu_devices
     from jaxobs.simulate import simulate
 
+    use_cpu_devices(args.cpu_devices)  # before any JAX computation
     out = check_writable(args.out)
     scenario = scenario_from_args(args)
     check_trajectories_fit(scenario, args.seeds)

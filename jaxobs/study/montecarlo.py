@@ -102,8 +102,10 @@ def compiled_runner(est, t, u, chunk: int, n_outputs: int, x0_hat=None, missing:
     t = jnp.asarray(t)
     u_arg = None if u is None else jnp.asarray(u)
     x0 = None if x0_hat is None else np.asarray(x0_hat, dtype=float)
-    fn = jax.jit(lambda yy, tt, uu: run_seeds_last(est, yy, tt, uu, x0_hat=x0).x_hat)
-    from jaxobs.parallel import seed_sharding
+    from jaxobs.parallel import per_device, seed_sharding
+
+    fn = jax.jit(lambda yy, tt, uu: per_device(  # each device its seeds
+        lambda ys: run_seeds_last(est, ys, tt, uu, x0_hat=x0).x_hat, yy))
 
     sharding = seed_sharding(chunk)  # seeds split over local devices (None: one device)
     spec = jax.ShapeDtypeStruct((chunk, t.shape[0], n_outputs), jnp.float64, sharding=sharding)
@@ -496,11 +498,12 @@ def fused_errors(estimator: str, scenario, chunk: int, windows, *, study=None, x
     seeds-last step on its output and adds the step's squared errors, weighted as in
     ``metrics.window_weights``, to per-seed sums: no (S, N+1, .) array is ever held, and the
     numbers are those of simulate + estimator + ``metrics.window_errors`` up to the order of the
-    additions of the sums.
+    additions of the sums. With several local devices each runs its share of the chunk's seeds
+    (``parallel.per_device``; ``jaxobs montecarlo --cpu-devices``).
     """
     from jaxobs.estimators.base import check_x0
     from jaxobs.metrics import window_weights
-    from jaxobs.parallel import shard_seeds
+    from jaxobs.parallel import per_device, shard_seeds
     from jaxobs.random import seed_key
     from jaxobs.simulate import grid_of, noise_maps
 
@@ -512,7 +515,12 @@ def fused_errors(estimator: str, scenario, chunk: int, windows, *, study=None, x
     covering = next((i for i in range(w.shape[0]) if np.all(w[i] > 0)), None)
     maps = noise_maps(scenario)
     u_arg = u if use_input else None
-    fn = eqx.filter_jit(_fused_pass)
+
+    @eqx.filter_jit
+    def fn(scenario, key, maps, est, x0, u_arg, w, covering):  # each device its seeds
+        return per_device(lambda k: _fused_pass(scenario, k, maps, est, x0, u_arg, w, covering),
+                          key)
+
     key0 = shard_seeds(seed_key(np.zeros(chunk, dtype=np.int64)))
     c0 = time.perf_counter()
     compiled = fn.lower(scenario, key0, maps, est, x0, u_arg, w, covering).compile()
