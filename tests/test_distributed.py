@@ -112,7 +112,14 @@ def test_cpu_devices_split_the_seeds_with_the_same_bits(tmp_path):
             "'--save-per-seed', sys.argv[1] + '/f.npz']\n"
             "assert main(a) == 0\n"
             "assert main([*a[:-4], '--no-fuse', '--out', sys.argv[1] + '/n.json', "
-            "'--save-per-seed', sys.argv[1] + '/n.npz']) == 0\n")
+            "'--save-per-seed', sys.argv[1] + '/n.npz']) == 0\n"
+            # a seed count the devices do not divide: one device runs it all (the fallback)
+            "import jax, jax.numpy as jnp\nfrom jaxobs.parallel import per_device\n"
+            "f = jax.jit(lambda a, b: per_device(lambda c, d: c * d.sum(-1), a, b))\n"
+            "for s, devs in ((4, 2), (3, 1)):\n"
+            "    out = f(jnp.arange(s + 0.0), jnp.ones((s, 2)))\n"
+            "    assert len(out.sharding.device_set) == devs, (s, out.sharding)\n"
+            "    assert (out == 2 * jnp.arange(s)).all()\n")
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
                           text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert proc.returncode == 0, proc.stderr
