@@ -12,10 +12,14 @@ def pytest_configure(config):
     study stages (the arm's EKF, the NLPV observer, ...) with the same shapes. A clean checkout
     starts with an empty cache, under .pytest_cache/; set JAX_COMPILATION_CACHE_DIR to choose
     another place, or to an empty string to run without it."""
-    # one CPU device in the test process: an in-process `main(["montecarlo", ...])` would
-    # otherwise give the rest of the run one per core (parallel.use_cpu_devices)
+    # one CPU device in the test process and the commands it starts, as a user's own choice
+    # (parallel.use_cpu_devices leaves it alone): an in-process `main(["montecarlo", ...])`
+    # would otherwise give the rest of the run one device per core, and every `jaxobs
+    # montecarlo` / `simulate` subprocess would claim both cores beside the other xdist worker
+    # (the suite took 833 s instead of ~755). Tests of several devices ask for them.
     if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        jax.config.update("jax_num_cpu_devices", 1)
+        os.environ.setdefault("JAX_NUM_CPU_DEVICES", "1")
+        jax.config.update("jax_num_cpu_devices", int(os.environ["JAX_NUM_CPU_DEVICES"]))
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ and getattr(config, "cache", None):
         os.environ["JAX_COMPILATION_CACHE_DIR"] = str(config.cache.mkdir("jax-compilation"))
     where = os.environ.get("JAX_COMPILATION_CACHE_DIR", "")

@@ -147,3 +147,20 @@ def test_cpu_devices_refusals(tmp_path):
     assert main(["montecarlo", "--estimator", "ekf", "--cpu-devices", "0",
                  "--out", str(tmp_path / "mc.json")]) == 2
     assert not (tmp_path / "mc.json").exists()
+
+
+def test_cpu_devices_default_is_one_per_core():
+    """use_cpu_devices(None) in a fresh process: one device per core it may use; one with
+    several processes; left alone where the user chose (XLA_FLAGS)."""
+    code = ("import os, jax\nfrom jaxobs.parallel import use_cpu_devices\n"
+            "os.environ['XLA_FLAGS'] = '--xla_force_host_platform_device_count=2'\n"
+            "assert use_cpu_devices(None) is None\n"
+            "del os.environ['XLA_FLAGS']\n"
+            "assert use_cpu_devices(None, several_processes=True) == 1\n"
+            "jax.config.update('jax_num_cpu_devices', -1)  # no backend yet: as at the start\n"
+            "n = use_cpu_devices(None)\n"
+            "assert n == len(os.sched_getaffinity(0)) == jax.local_device_count(), n\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**env, "JAX_PLATFORMS": "cpu"})
+    assert proc.returncode == 0, proc.stderr

@@ -99,7 +99,8 @@ def test_rerun_gives_identical_numbers_and_failures_are_reported(tmp_path, small
 def test_two_devices_give_the_same_numbers(tmp_path, small_run):
     code, cfg, one = small_run
     two = tmp_path / "two"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}  # (conftest)
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     proc = subprocess.run([sys.executable, "-m", "jaxobs", "reproduce", "--config", str(cfg),
                            "--out", str(two)], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
