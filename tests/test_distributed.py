@@ -102,17 +102,15 @@ def test_initialize_flags():
 
 
 def test_cpu_devices_split_the_seeds_with_the_same_bits(tmp_path):
-    """--cpu-devices 2: each chunk's 16 seeds run 8 per device, fused (ekf) and not (--no-fuse,
-    the seeds-last runner under parallel.per_device); per-seed errors equal to one device's
-    to the last bit (as with --chunk, a device's batch of 8 seeds can round one entry of 64
-    differently from a batch of 16)."""
+    """--cpu-devices 2: each chunk's 16 seeds run 8 per device in the fused pass (ekf); per-seed
+    errors equal to one device's to the last bit (as with --chunk, a device's batch of 8 seeds
+    can round one entry of 64 differently from a batch of 16). The unfused runner under
+    parallel.per_device on two devices: tests/study/test_reproduce.py (its nlpv row)."""
     mc = ["montecarlo", "--estimator", "ekf", "--seeds", "16", "--chunk", "16", "--t-final", "0.1"]
     code = ("import sys\nfrom jaxobs.cli import main\n"
             f"a = {mc!r} + ['--cpu-devices', '2', '--out', sys.argv[1] + '/f.json', "
             "'--save-per-seed', sys.argv[1] + '/f.npz']\n"
             "assert main(a) == 0\n"
-            "assert main([*a[:-4], '--no-fuse', '--out', sys.argv[1] + '/n.json', "
-            "'--save-per-seed', sys.argv[1] + '/n.npz']) == 0\n"
             # a seed count the devices do not divide: one device runs it all (the fallback)
             "import jax, jax.numpy as jnp\nfrom jaxobs.parallel import per_device\n"
             "f = jax.jit(lambda a, b: per_device(lambda c, d: c * d.sum(-1), a, b))\n"
@@ -123,7 +121,7 @@ def test_cpu_devices_split_the_seeds_with_the_same_bits(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
                           text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert proc.returncode == 0, proc.stderr
-    for name, extra in (("f", []), ("n", ["--no-fuse"])):
+    for name, extra in (("f", []),):
         assert main([*mc, *extra, "--out", str(tmp_path / f"one{name}.json"),
                      "--save-per-seed", str(tmp_path / f"one{name}.npz")]) == 0
         two = json.loads((tmp_path / f"{name}.json").read_text())
