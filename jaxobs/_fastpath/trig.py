@@ -13,8 +13,10 @@ libm: at most 1 ulp apart for |x| <= 1e3, 2 ulp near 1e5 (``tests/_fastpath/test
 sin(-0.0) is +0.0 here. Arguments of magnitude ``LIMIT`` or more, NaN and infinities are not
 reduced accurately by this scheme: when any element of the array has one, the whole array goes
 to ``lax.sin`` / ``lax.cos`` instead (one ``lax.cond`` per call), so a diverged seed costs
-speed, never accuracy (the check costs about 8% of the NLPV observer's fast step: 146 against
-134 ns per seed-step without it, in-process interleaved A/B, load 5-6; kept).
+speed, never accuracy (the check, ``in_range``, cost about 8% of the NLPV observer's fast step
+as one boolean reduction over all rows: 146 against 134 ns per seed-step without it,
+in-process interleaved A/B, load 5-6; with the rows max-combined first its kernels' share of
+the step's samples under ``perf`` fell from 6.2% to 3.5%).
 ``fusion.staged`` computes every float64 sin and cos this way
 (``sincos_parts``: the rows of a level in parts by what is read of them).
 """
@@ -71,6 +73,18 @@ def cis(x, finish=None):
     return sincos_parts(jnp.asarray(x)[None], (("cis", 1),), lambda z: done(z[0]))[0]
 
 
+def in_range(x):
+    """True when every element of the float64 array x (k, ...) is below ``LIMIT`` in magnitude
+    (False for a NaN or an infinity): where the polynomials of ``sincos_parts`` apply.
+
+    The rows are combined elementwise first (one vectorized max over k) and only the (...,)
+    result is reduced: XLA:CPU reduces a boolean array one byte at a time, so reducing k times
+    fewer of them is most of the check's cost saved (3 x 1000 float64: 0.85 against 1.3 us in
+    a scan of 20000 checks on this machine). A NaN propagates through ``jnp.max``."""
+    a = jnp.abs(jnp.asarray(x))
+    return jnp.all((jnp.max(a, axis=0) if a.ndim > 1 else a) < LIMIT)
+
+
 def sincos_parts(x, parts, finish=None):
     """Of the rows of a float64 array x (k, ...), taken in ``parts`` [(kind, number of rows)]
     in order: cis of a "cis" part (complex128), sin of a "sin" part and cos of a "cos" part
@@ -96,8 +110,7 @@ def sincos_parts(x, parts, finish=None):
                             else c))
         return tuple(out)
 
-    ok = jnp.all(jnp.abs(x) < LIMIT)  # False for NaN or inf too
-    return jax.lax.cond(ok, lambda v: each(v, _kernels),
+    return jax.lax.cond(in_range(x), lambda v: each(v, _kernels),
                         lambda v: each(v, lambda u: (jnp.sin(u), jnp.cos(u))), x)
 
 
