@@ -15,13 +15,15 @@ reduced accurately by this scheme: when any element of the array has one, the wh
 to ``lax.sin`` / ``lax.cos`` instead (one ``lax.cond`` per call), so a diverged seed costs
 speed, never accuracy (the check, ``in_range``, cost about 8% of the NLPV observer's fast step
 as one boolean reduction over all rows: 146 against 134 ns per seed-step without it,
-in-process interleaved A/B, load 5-6; with the rows max-combined first its kernels' share of
-the step's samples under ``perf`` fell from 6.2% to 3.5%).
+in-process interleaved A/B, load 5-6; with the rows combined first its kernels' share of the
+step's samples under ``perf`` fell from 6.2% to about 3.5%).
 ``fusion.staged`` computes every float64 sin and cos this way
 (``sincos_parts``: the rows of a level in parts by what is read of them).
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -77,12 +79,15 @@ def in_range(x):
     """True when every element of the float64 array x (k, ...) is below ``LIMIT`` in magnitude
     (False for a NaN or an infinity): where the polynomials of ``sincos_parts`` apply.
 
-    The rows are combined elementwise first (one vectorized max over k) and only the (...,)
-    result is reduced: XLA:CPU reduces a boolean array one byte at a time, so reducing k times
-    fewer of them is most of the check's cost saved (3 x 1000 float64: 0.85 against 1.3 us in
-    a scan of 20000 checks on this machine). A NaN propagates through ``jnp.max``."""
+    The rows' comparisons are combined elementwise first (one fused loop over the k rows) and
+    only the (...,) result is reduced: XLA:CPU reduces a boolean array one byte at a time (and
+    a max over the leading axis row by row), so reducing k times fewer booleans is most of the
+    check's cost saved. One check of (k, 1000) in a 20000-step scan, by process CPU on this
+    machine: k = 3 0.72 against 1.42 us, k = 8 1.3 against 3.7, k = 26 8.3 against 26.5."""
     a = jnp.abs(jnp.asarray(x))
-    return jnp.all((jnp.max(a, axis=0) if a.ndim > 1 else a) < LIMIT)
+    if a.ndim < 2:
+        return jnp.all(a < LIMIT)
+    return jnp.all(functools.reduce(jnp.logical_and, [a[i] < LIMIT for i in range(a.shape[0])]))
 
 
 def sincos_parts(x, parts, finish=None):

@@ -112,11 +112,12 @@ def test_staged_stages_are_not_split_over_threads():
 
 def test_in_range_is_false_for_nan_inf_or_limit_at_any_position():
     check = jax.jit(_trig.in_range)
-    x = np.random.default_rng(5).uniform(-9, 9, (3, 37))
-    assert bool(check(x))
     assert bool(check(np.full((2, 3), np.nextafter(_trig.LIMIT, 0.0))))
-    for value in (np.nan, np.inf, -np.inf, _trig.LIMIT, -_trig.LIMIT, 1e300):
-        for pos in np.ndindex(x.shape):
-            bad = x.copy()
-            bad[pos] = value
-            assert not bool(check(bad)), (value, pos)
+    for shape in ((3, 37), (9, 5), (11,)):
+        x = np.random.default_rng(5).uniform(-9, 9, shape)
+        assert bool(check(x))
+        for value in (np.nan, np.inf, -np.inf, _trig.LIMIT, -_trig.LIMIT, 1e300):
+            for pos in np.ndindex(x.shape):
+                bad = x.copy()
+                bad[pos] = value
+                assert not bool(check(bad)), (value, pos)
