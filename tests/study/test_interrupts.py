@@ -1,9 +1,11 @@
 """`jaxobs reproduce` interrupted: Ctrl-C in every stage, SIGKILL while figures are written.
 
 The signals are sent by the study's own test hook ($JAXOBS_TEST_SIGNAL, ``jaxobs._signals``) as a
-stage starts (it then does not run) or, for the EKF (continuous-discrete), 0.3 s into the stage
-(it runs to its end), not by sleeping and guessing. The runs share a
-persistent XLA cache so each stage compiles once (a tiny study: 2 seeds, 0.2 s).
+stage starts (it then does not run) or, for the EKF, 0.3 s into the stage (it runs to its end),
+not by sleeping and guessing. The runs share a persistent XLA cache so each stage compiles once
+(a tiny study: 2 seeds, 0.2 s). Its one estimator row is the EKF: every run re-traces the rows
+it reaches (the cache holds compiled programs, not traces), and with the EKF (continuous-
+discrete) as the row, which is slower to trace, this module took 94 s of CPU against 57 s.
 """
 
 import json
@@ -16,7 +18,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = """
-estimators = ["ekf-cd"]
+estimators = ["ekf"]
 [seeds]
 count = 2
 mhe_fine = 1
@@ -29,9 +31,9 @@ sweep = [10.0]
 t_final = 0.2
 windows = [[0.0, 0.2]]
 """
-SMALL = TINY.replace('["ekf-cd"]', '["ekf"]').replace('["nlpv"]', "[]").replace("[10.0]", "[]")
+SMALL = TINY.replace('["nlpv"]', "[]").replace("[10.0]", "[]")
 # In one process: a complete run under umask 027 (the earlier result), then one run interrupted
-# in each stage (the EKF (continuous-discrete) one last, its SIGINT sent 0.3 s into the stage),
+# in each stage (the EKF one last, its SIGINT sent 0.3 s into the stage),
 # the report printed, and last a run of the SMALL study killed (SIGKILL) as it writes figures.
 DRIVER = r"""
 import json, os, sys
@@ -44,7 +46,7 @@ assert main(["reproduce", "--quiet", "--config", cfg, "--out", str(out)]) == 0
 before = read_manifest(out)
 modes = {p.name: p.stat().st_mode & 0o777 for p in out.iterdir()}
 stages = list(json.loads((out / "results.json").read_text())["stage_seconds"])
-last = "estimator EKF (continuous-discrete)"
+last = "estimator EKF (continuous-time)"
 runs = {}
 for name in [s for s in stages if s != last] + [last]:
     os.environ["JAXOBS_TEST_SIGNAL"] = f"{name}:INT" + (":0.3" if name == last else "")
