@@ -46,7 +46,6 @@ derivative of the optimal estimates (implicit function theorem at each window's 
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -55,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from jaxobs._fastpath.compile_options import ELEMENTAL_EMITTERS, cpu_jit
 from jaxobs._validation import JaxobsError, check_choice, check_pd, check_shape
 from jaxobs.estimators._mhe_solvers import (
     Model,
@@ -683,7 +683,6 @@ class _ByIdentity:
         return isinstance(other, _ByIdentity) and other.obj is self.obj
 
 
-@functools.partial(jax.jit, static_argnames=("system_box",))
 def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None, R=None, Q=None):
     system = system_box.obj
     missing = mask is not None or R is not None or Q is not None
@@ -703,6 +702,9 @@ def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None, R
     diag = MHEDiagnostics(infos.iterations, infos.cost, infos.grad_norm, infos.converged,
                           jnp.ones_like(infos.converged))
     return EstimateResult(xs, diag)
+
+
+_run_core = cpu_jit(_run_core, ELEMENTAL_EMITTERS, static_argnames=("system_box",))
 
 
 def run_mhe_batched(
