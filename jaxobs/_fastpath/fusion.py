@@ -35,6 +35,19 @@ plan rests on:
    Tsit5, in three A/B runs under load 6-13: 1-4% less CPU by the minimum, 2-7% by the median;
    the EKF and the UKF unchanged), so ``run.seeds_last_of`` plans without ``div`` as a level.
 
+7. Each stage's buffer (``_unpartitioned``) is zeroed before its in-place write: a separate
+   broadcast kernel per stage result (53 in the compiled NLPV observer step, both branches of
+   each range check counted; about 4.5% of its perf samples). No other form tried writes less:
+   XLA:CPU has no uninitialized buffer (``lax.empty`` lowers to zeros on CPU; the
+   ``AllocateBuffer`` custom call has no Host implementation). A buffer passed into the ``cond``
+   (the last step's, carried by the scan; branch ``nlpv3-scratch-experiment``) is copied before
+   a branch writes it in place: 53 broadcasts became 83 copies, and the NLPV observer (1000
+   seeds x 2001 steps, process CPU, interleaved in one process, load 2.4) took 9% more by the
+   median, 11% by the minimum (15 pairs), the same numbers bit for bit. A ``while_loop`` run
+   once as the barrier copies its inputs, and XLA hoists the stage out of the loop unless it
+   reads the loop index. ``benchmarks/stage_buffers.py`` times the three forms on a synthetic
+   single-``cond`` step (there the copies cost about what the zeros do).
+
 On another backend or jax version these facts need measuring again (``benchmarks/ekf.py``).
 ``entries.barrier`` (``linalg.stage`` in a per-seed step) marks further stage boundaries.
 """
