@@ -45,11 +45,12 @@ plan rests on:
    seeds x 2001 steps, process CPU, interleaved in one process, load 2.4) took 9% more by the
    median, 11% by the minimum (15 pairs), the same numbers bit for bit. A ``while_loop`` run
    once as the barrier copies its inputs, and XLA hoists the stage out of the loop unless it
-   reads the loop index. ``benchmarks/stage_buffers.py`` times the three forms on a synthetic
-   single-``cond`` step (there the copies cost about what the zeros do). Fewer buffers, a level's
-   sin-only rows stored as complex rows beside its cis rows (one buffer and one write per
-   level: 29 broadcasts instead of 53), took 13% more by the minimum, 21% by the median (11
-   pairs, load 2.4): the float64 rows' smaller writes are worth more than the kernels saved.
+   reads the loop index. That branch's ``benchmarks/stage_buffers.py`` times the three forms
+   on a synthetic single-``cond`` step (there the copies cost about what the zeros do). Fewer
+   buffers, a level's sin-only rows stored as complex rows beside its cis rows (one buffer and
+   one write per level: 29 broadcasts instead of 53), took 13% more by the minimum, 21% by the
+   median (11 pairs, load 2.4): the float64 rows' smaller writes are worth more than the
+   kernels saved.
 
 On another backend or jax version these facts need measuring again (``benchmarks/ekf.py``).
 ``entries.barrier`` (``linalg.stage`` in a per-seed step) marks further stage boundaries.
