@@ -9,7 +9,8 @@ the JSON all included) and prints, as medians:
   ``study.montecarlo.fused_errors``), so its JSON has no estimator time of its own
   (``estimator_seconds`` is null, ``pass_seconds`` is the pass): the estimator's own time is
   measured here, in this process, right after each command (the same load), as the command
-  runs it unfused (``compiled_runner``: the seeds-last EKF compiled for the command's chunk) on
+  runs it unfused (``compiled_runner``: the seeds-last EKF compiled for the unfused command's
+  chunk, ``DEFAULT_CHUNK`` = 500 seeds, on one device, whatever chunk the fused command ran) on
   --baseline-steps steps of simulated measurements (the median of 3 runs: a single one moved
   by up to 2x at load 3-4), scaled to the command's seed-steps; a JSON
   that has ``estimator_seconds`` (an unfused run) is used as it is;
@@ -30,7 +31,7 @@ The command's time stage by stage (imports, set-up, compilation, passes, teardow
 ``benchmarks/montecarlo_stages.py``.
 
     python benchmarks/montecarlo.py [--seeds 4000] [--t-final 15] [--repeats 3] [--no-fuse]
-                                    [--cache]
+                                    [--chunk N] [--cache]
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ import jaxobs  # noqa: F401  (float64)
 from jaxobs.estimators import ekf as E
 from jaxobs.estimators.base import run_batched
 from jaxobs.simulate import paper_scenario, simulate
+from jaxobs.study.montecarlo import DEFAULT_CHUNK
 
 
 def command_runs(seeds: int, t_final: float, repeats: int, extra: tuple = (),
@@ -166,6 +168,9 @@ def main() -> None:
     ap.add_argument("--t-final", type=float, default=15.0)
     ap.add_argument("--baseline-steps", type=int, default=1500)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="pass --chunk to the command (default: the command's own, 500 seeds per "
+                         "device for the fused pass; --chunk 500 is the default before that)")
     ap.add_argument("--no-fuse", action="store_true",
                     help="run the command with --no-fuse (three timed steps per chunk)")
     ap.add_argument("--cache", action="store_true",
@@ -180,16 +185,17 @@ def main() -> None:
     seed_steps = args.seeds * round(args.t_final / 1e-3)
     variants = [("default: one CPU device per core", ()),
                 ("--cpu-devices 1", ("--cpu-devices", "1"))]
+    flags = (("--no-fuse",) if args.no_fuse else ()) + (
+        ("--chunk", str(args.chunk)) if args.chunk else ())
     runs = {v: [] for v, _ in variants}
     est_runs = {v: [] for v, _ in variants}
     for rep in range(args.repeats):  # the estimator alone right after each command: same load
         for label, devices in (variants if rep % 2 == 0 else variants[::-1]):
             load = os.getloadavg()[0]
-            (w, r), = command_runs(args.seeds, args.t_final, 1,
-                                   (("--no-fuse",) if args.no_fuse else ()) + devices)
+            (w, r), = command_runs(args.seeds, args.t_final, 1, flags + devices)
             runs[label].append((w, {**r, "load": load}))
-            if r.get("estimator_seconds") is None:
-                est_runs[label].append(estimator_ns(args.seeds, r["chunk"], base_steps, 3))
+            if r.get("estimator_seconds") is None:  # the unfused command's chunk, as before
+                est_runs[label].append(estimator_ns(args.seeds, DEFAULT_CHUNK, base_steps, 3))
     print(f"jaxobs montecarlo --estimator ekf --seeds {args.seeds} --t-final {args.t_final:g} "
           f"(median of {args.repeats} processes)")
     walls = {label: summary(label, runs[label], est_runs[label], seed_steps, base_steps)
@@ -204,8 +210,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as cache:
             for what in ("cold, writes the cache", "reads the cache"):
                 load = os.getloadavg()[0]
-                (w, r), = command_runs(args.seeds, args.t_final, 1,
-                                       ("--no-fuse",) if args.no_fuse else (), cache)
+                (w, r), = command_runs(args.seeds, args.t_final, 1, flags, cache)
                 print(f"persistent cache ({what}): load {load:4.2f}: command {w:6.2f} s (cpu "
                       f"{r['cpu_seconds']:6.2f}; compile {r['compile_seconds']:4.2f})")
     print(f"load average after   : {os.getloadavg()[0]:.2f}")

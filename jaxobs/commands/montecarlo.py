@@ -43,7 +43,7 @@ from jaxobs.commands._common import (
 
 def add_arguments(p):
     from jaxobs.parallel import add_cpu_devices_argument, add_process_arguments
-    from jaxobs.study.montecarlo import DEFAULT_CHUNK, ESTIMATORS
+    from jaxobs.study.montecarlo import DEFAULT_CHUNK, ESTIMATORS, FUSED_CHUNK_PER_DEVICE
 
     p.add_argument("--estimator", required=True, choices=sorted(ESTIMATORS),
                    help="the estimator to run")
@@ -67,9 +67,11 @@ def add_arguments(p):
 
     p.add_argument("--solver", default=None, choices=tuple(SOLVERS),
                    help="diffrax solver of nlpv / ekf-cd between samples (default tsit5)")
-    p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
-                   help=f"seeds simulated and estimated at a time (default {DEFAULT_CHUNK}; "
-                        "the results do not depend on it)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help=f"seeds simulated and estimated at a time (default: "
+                        f"{FUSED_CHUNK_PER_DEVICE} per local device for the fused pass, which "
+                        f"holds no trajectory; {DEFAULT_CHUNK} otherwise; the results do not "
+                        "depend on it)")
     p.add_argument("--mhe-dt", type=float, default=0.05,
                    help="mhe: its sample time, a whole multiple of --dt (default 0.05)")
     p.add_argument("--horizon", type=int, default=10, help="mhe: horizon N (default 10)")
@@ -163,7 +165,14 @@ def run(args) -> int:
     from jaxobs.design.io import load_design, write_json_atomic
     from jaxobs.parallel import cluster_detected, initialize, use_cpu_devices
     from jaxobs.study.designs import DEFAULT_DESIGN_LABEL, default_design
-    from jaxobs.study.montecarlo import check_mhe_horizon, check_size, default_windows, montecarlo
+    from jaxobs.study.montecarlo import (
+        check_mhe_horizon,
+        check_size,
+        default_chunk,
+        default_windows,
+        fusable,
+        montecarlo,
+    )
 
     # before any JAX computation: the CPU device count and jax.distributed are set before the
     # backends start
@@ -173,7 +182,7 @@ def run(args) -> int:
     out = check_writable(args.out)
     per_seed_out = (check_writable(args.save_per_seed, "--save-per-seed")
                     if args.save_per_seed else None)
-    if args.chunk < 1:
+    if args.chunk is not None and args.chunk < 1:
         raise JaxobsError(f"--chunk: expected at least 1, got {args.chunk}")
     if args.system is not None:
         from jaxobs.commands.estimate import factory_scenario_from_args
@@ -186,9 +195,13 @@ def run(args) -> int:
     if args.variance == 0 and args.estimator != "nlpv":
         raise JaxobsError(f"--variance: expected a positive number for {args.estimator} (its "
                           "noise statistics come from it), got 0")
-    check_size(scenario, args.seeds, args.chunk, len(default_windows(scenario.t_final)),
+    fused = not args.no_fuse and fusable(args.estimator, scenario)
+    chunk = (default_chunk(args.estimator, scenario, args.seeds, fuse=not args.no_fuse)
+             if args.chunk is None else args.chunk)  # montecarlo's default, said here first
+    check_size(scenario, args.seeds, chunk, len(default_windows(scenario.t_final)),
                names={"seeds": "--seeds", "chunk": "--chunk", "t_final": "--t-final"},
-               warn=lambda msg: print(f"warning: {msg}", file=sys.stderr, flush=True))
+               warn=lambda msg: print(f"warning: {msg}", file=sys.stderr, flush=True),
+               fused=fused)
     import jax
 
     writer = not distributed or jax.process_index() == 0

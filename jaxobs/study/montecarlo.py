@@ -51,6 +51,14 @@ from jaxobs.study.designs import (  # noqa: F401  (kept importable from here)
 #: (on the 2-core CPU the EKF runs ~5% faster in chunks of 256, ekf-cd and nlpv ~30% slower;
 #: ``benchmarks/ekf.py``).
 DEFAULT_CHUNK = 500
+#: Default seeds per local device of a fused run (``fused_errors``: no trajectory held, each
+#: chunk is split over the devices by ``parallel.per_device``): the chunk is this times the
+#: device count (``default_chunk``). Its working set is ~7.4 kB per seed (XLA's
+#: ``memory_analysis`` of the arm's pass: 2.1 MB of temporaries for 250 seeds a device, 4.0 MB
+#: for 500), so the chunk is set by speed, not memory: on the 2-core CPU 500 seeds a device
+#: (``--chunk 1000``) ran the pass in 3.64 / 4.13 s against 4.34 / 4.40 s for 250 a device
+#: (``benchmarks/montecarlo.py``).
+FUSED_CHUNK_PER_DEVICE = 500
 
 
 class Prepared(NamedTuple):
@@ -521,7 +529,11 @@ def fused_errors(estimator: str, scenario, chunk: int, windows, *, study=None, x
         return per_device(lambda k: _fused_pass(scenario, k, maps, est, x0, u_arg, w, covering),
                           key)
 
-    key0 = shard_seeds(seed_key(np.zeros(chunk, dtype=np.int64)))
+    def keys(ids):  # the key words from the host: placing numpy on the seed mesh compiles
+        return shard_seeds(tuple(np.asarray(k) for k in seed_key(ids)))  # nothing (a device
+        # array's reshard compiled a slicing program, 0.05-0.18 s)
+
+    key0 = keys(np.zeros(chunk, dtype=np.int64))
     c0 = time.perf_counter()
     compiled = fn.lower(scenario, key0, maps, est, x0, u_arg, w, covering).compile()
     seconds = time.perf_counter() - c0
@@ -533,7 +545,7 @@ def fused_errors(estimator: str, scenario, chunk: int, windows, *, study=None, x
             raise JaxobsError(f"ids: at most {chunk} seeds per call, got {k}")
         padded = np.concatenate([ids, np.full(chunk - k, ids[-1])])
         l2, bad = jax.block_until_ready(
-            compiled(scenario, shard_seeds(seed_key(padded)), maps, est, x0, u_arg, w, covering))
+            compiled(scenario, keys(padded), maps, est, x0, u_arg, w, covering))
         return np.asarray(l2)[:k], np.asarray(bad)[:k]
 
     return run, extra, seconds
@@ -555,20 +567,51 @@ def chunk_bytes(scenario, chunk: int) -> int:
     return trajectory_bytes(chunk, scenario.n_steps + 1, 2 * (n + p) + 2 * n, copies=1)
 
 
+def fused_chunk_bytes(scenario, chunk: int, n_windows: int) -> int:
+    """Working set of one chunk of the fused pass (``fused_errors``), an upper bound: a block of
+    ``simulate.NOISE_BLOCK`` steps of noise and the step's temporaries, 2 (n + p + q) float64
+    per seed and step of the block (12 kB a seed for the arm; XLA's ``memory_analysis``: 7.4),
+    and twice the grid, input and window weights (N+1 samples)."""
+    from jaxobs.memory import F64
+    from jaxobs.simulate import NOISE_BLOCK
+
+    sys = scenario.system
+    n1 = scenario.n_steps + 1
+    width = sys.n_states + sys.n_outputs + sys.n_noises
+    return (int(chunk) * min(NOISE_BLOCK, n1) * 2 * width * F64
+            + 2 * n1 * (1 + sys.n_inputs + int(n_windows)) * F64)
+
+
+def default_chunk(estimator: str, scenario, seeds: int, *, fuse: bool = True,
+                  trajectories=()) -> int:
+    """The chunk ``montecarlo`` (and ``jaxobs montecarlo``) runs when none is given: for a fused
+    run (``fuse`` and ``fusable``) ``FUSED_CHUNK_PER_DEVICE`` seeds per local device (fewer
+    seeds: their count rounded up to a multiple of the device count, the pass pads), otherwise
+    ``DEFAULT_CHUNK`` (trajectories held: ``chunk_bytes``), at most ``seeds``."""
+    seeds = int(seeds)
+    if not (fuse and fusable(estimator, scenario, trajectories)):
+        return min(DEFAULT_CHUNK, seeds)
+    devices = jax.local_device_count()
+    return min(FUSED_CHUNK_PER_DEVICE * devices, -(-seeds // devices) * devices)
+
+
 def check_size(scenario, seeds: int, chunk: int, n_windows: int, *, names=None,
-               warn: Callable[[str], None] | None = None) -> None:
+               warn: Callable[[str], None] | None = None, fused: bool = False) -> None:
     """Refuse before any work a run whose chunk or per-seed errors do not fit in memory (one
     line naming the argument: ``names`` maps "seeds", "chunk", "t_final" to what the user typed,
-    e.g. CLI flags), and ``warn`` (a message) when it would take more than ``WARN_SECONDS``."""
+    e.g. CLI flags), and ``warn`` (a message) when it would take more than ``WARN_SECONDS``.
+    ``fused``: the run is one fused pass per chunk (``fused_chunk_bytes``, no trajectory)."""
     from jaxobs.memory import check_fits
 
     names = {"seeds": "seeds", "chunk": "chunk", "t_final": "t_final", **(names or {})}
     n = scenario.system.n_states
     chunk = min(int(chunk), int(seeds))
     steps = scenario.n_steps
-    check_fits(chunk_bytes(scenario, 1), names["t_final"], scenario.t_final,
-               f"hold even one seed's trajectory of {steps} steps")
-    check_fits(chunk_bytes(scenario, chunk), names["chunk"], chunk,
+    size = ((lambda c: fused_chunk_bytes(scenario, c, n_windows)) if fused
+            else (lambda c: chunk_bytes(scenario, c)))
+    check_fits(size(1), names["t_final"], scenario.t_final,
+               f"hold even one seed's {'pass' if fused else 'trajectory'} of {steps} steps")
+    check_fits(size(chunk), names["chunk"], chunk,
                f"hold a chunk of {chunk} seeds x {steps} steps",
                f"use a smaller {names['chunk']}")
     check_fits(int(seeds) * (n_windows * n * 8 + 1), names["seeds"], seeds,
@@ -591,7 +634,7 @@ def montecarlo(
     variance: float = 0.1,
     design=None,
     windows=None,
-    chunk: int = DEFAULT_CHUNK,
+    chunk: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     per_seed: bool = False,
     trajectories=(),
@@ -604,7 +647,8 @@ def montecarlo(
     with noise maps "separate" (process and measurement noise apart, the paper's EKF section)
     for every estimator unless given. Seeds are simulated, estimated and reduced to per-seed errors
     ``chunk`` at a time (``seed_errors``: memory bounded by the chunk, whatever the seed count;
-    the numbers do not depend on it). Returns {estimator, seeds, dt, t_final, noise, noise_maps,
+    the numbers do not depend on it; default ``default_chunk``: 500 seeds per local device for a
+    fused run, 500 otherwise). Returns {estimator, seeds, dt, t_final, noise, noise_maps,
     generator, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
     wall_seconds, ns_per_seed_step (estimator time only, compilation excluded; for a fused run,
     ``fuse`` and ``fusable``, the one pass of truth, estimator and errors: "pass_seconds", with
@@ -619,7 +663,7 @@ def montecarlo(
     check_choice("estimator", estimator, tuple(ESTIMATORS))
     if int(seeds) != seeds or seeds < 1:
         raise JaxobsError(f"seeds: expected a positive integer, got {seeds!r}")
-    if int(chunk) != chunk or chunk < 1:
+    if chunk is not None and (int(chunk) != chunk or chunk < 1):
         raise JaxobsError(f"chunk: expected a positive integer, got {chunk!r}")
     if scenario is None:
         if noise_maps is None:  # one truth for every estimator (the design must match it)
@@ -629,8 +673,10 @@ def montecarlo(
     n_steps = steps_for(scenario.dt, scenario.t_final)
     windows = default_windows(scenario.t_final) if windows is None else tuple(windows)
     labels = [window_label(w) for w in windows]
-    chunk = min(int(chunk), int(seeds))
-    check_size(scenario, seeds, chunk, len(windows))
+    fused = fuse and fusable(estimator, scenario, trajectories)
+    chunk = (default_chunk(estimator, scenario, seeds, fuse=fuse, trajectories=trajectories)
+             if chunk is None else min(int(chunk), int(seeds)))
+    check_size(scenario, seeds, chunk, len(windows), fused=fused)
     from jaxobs.parallel import gather_chunks, process_chunks
 
     n_chunks = -(-int(seeds) // chunk)

@@ -192,3 +192,23 @@ def test_fused_pass_gives_the_numbers_of_simulate_estimate_and_metrics(windows):
         assert not MC.fusable("ekf", paper_scenario())
     finally:
         MC.ESTIMATORS["ekf"] = builtin
+
+
+def test_default_chunk_per_device_and_the_fused_pass_sized_without_trajectories(monkeypatch):
+    import jax
+
+    import jaxobs.memory
+
+    sc = paper_scenario()  # 15 s at 1 ms
+    monkeypatch.setattr(jax, "local_device_count", lambda: 2)
+    assert MC.default_chunk("ekf", sc, 4000) == 2 * MC.FUSED_CHUNK_PER_DEVICE
+    assert MC.default_chunk("ekf", sc, 5) == 6  # each device its 3 seeds, one padded
+    assert MC.default_chunk("ekf", sc, 4000, fuse=False) == MC.DEFAULT_CHUNK
+    assert MC.default_chunk("ekf", sc, 4000, trajectories=[0]) == MC.DEFAULT_CHUNK
+    assert MC.default_chunk("nlpv", sc, 7) == 7
+    # 1000 seeds: 2.4 GB of trajectories unfused, ~12 MB in the fused pass
+    monkeypatch.setattr(jaxobs.memory, "available_bytes", lambda: 100_000_000)
+    with pytest.raises(JaxobsError, match=r"--chunk: 1000 needs about 2\.4 GB .*100\.0 MB"):
+        MC.check_size(sc, 4000, 1000, 2, names={"chunk": "--chunk"})
+    MC.check_size(sc, 4000, 1000, 2, fused=True)
+    assert MC.fused_chunk_bytes(sc, 1000, 2) < 15e6
