@@ -585,14 +585,17 @@ def fused_chunk_bytes(scenario, chunk: int, n_windows: int) -> int:
 def default_chunk(estimator: str, scenario, seeds: int, *, fuse: bool = True,
                   trajectories=()) -> int:
     """The chunk ``montecarlo`` (and ``jaxobs montecarlo``) runs when none is given: for a fused
-    run (``fuse`` and ``fusable``) ``FUSED_CHUNK_PER_DEVICE`` seeds per local device (fewer
-    seeds: their count rounded up to a multiple of the device count, the pass pads), otherwise
-    ``DEFAULT_CHUNK`` (trajectories held: ``chunk_bytes``), at most ``seeds``."""
+    run (``fuse`` and ``fusable``) at most ``FUSED_CHUNK_PER_DEVICE`` seeds per local device,
+    the seeds shared evenly by as few chunks as that allows and each chunk a multiple of the
+    device count (every chunk is padded to the one compiled size: 4500 seeds on 2 devices run
+    as 5 chunks of 900, not 1000 + 500 padded), otherwise ``DEFAULT_CHUNK`` (trajectories held:
+    ``chunk_bytes``), at most ``seeds``."""
     seeds = int(seeds)
     if not (fuse and fusable(estimator, scenario, trajectories)):
         return min(DEFAULT_CHUNK, seeds)
     devices = jax.local_device_count()
-    return min(FUSED_CHUNK_PER_DEVICE * devices, -(-seeds // devices) * devices)
+    n_chunks = -(-seeds // (FUSED_CHUNK_PER_DEVICE * devices))
+    return -(-seeds // (n_chunks * devices)) * devices
 
 
 def check_size(scenario, seeds: int, chunk: int, n_windows: int, *, names=None,

@@ -203,6 +203,8 @@ def test_default_chunk_per_device_and_the_fused_pass_sized_without_trajectories(
     monkeypatch.setattr(jax, "local_device_count", lambda: 2)
     assert MC.default_chunk("ekf", sc, 4000) == 2 * MC.FUSED_CHUNK_PER_DEVICE
     assert MC.default_chunk("ekf", sc, 5) == 6  # each device its 3 seeds, one padded
+    assert MC.default_chunk("ekf", sc, 4500) == 900  # 5 even chunks, none padded
+    assert MC.default_chunk("ekf", sc, 4001) == 802  # 5 chunks, 9 seeds padded
     assert MC.default_chunk("ekf", sc, 4000, fuse=False) == MC.DEFAULT_CHUNK
     assert MC.default_chunk("ekf", sc, 4000, trajectories=[0]) == MC.DEFAULT_CHUNK
     assert MC.default_chunk("nlpv", sc, 7) == 7
