@@ -57,7 +57,9 @@ DEFAULT_CHUNK = 500
 #: ``memory_analysis`` of the arm's pass: 2.1 MB of temporaries for 250 seeds a device, 4.0 MB
 #: for 500), so the chunk is set by speed, not memory: on the 2-core CPU 500 seeds a device
 #: (``--chunk 1000``) ran the pass in 3.64 / 4.13 s against 4.34 / 4.40 s for 250 a device
-#: (``benchmarks/montecarlo.py``).
+#: (``benchmarks/montecarlo.py``); 4000 seeds, three interleaved pairs under load 2.7-3.3: 9.04,
+#: 8.23, 4.87 s against 11.28, 10.12, 5.11 s. 1000 a device was not clearly faster (process
+#: CPU per seed-step 150 vs 155 ns, medians of 12 chunks under load 4-5).
 FUSED_CHUNK_PER_DEVICE = 500
 
 
