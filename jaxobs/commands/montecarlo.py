@@ -70,8 +70,8 @@ def add_arguments(p):
     p.add_argument("--chunk", type=int, default=None,
                    help=f"seeds simulated and estimated at a time (default: "
                         f"{FUSED_CHUNK_PER_DEVICE} per local device for the fused pass, which "
-                        f"holds no trajectory; {DEFAULT_CHUNK} otherwise; the results do not "
-                        "depend on it)")
+                        f"holds no trajectory; {DEFAULT_CHUNK} otherwise; the results depend on "
+                        "it only to rounding)")
     p.add_argument("--mhe-dt", type=float, default=0.05,
                    help="mhe: its sample time, a whole multiple of --dt (default 0.05)")
     p.add_argument("--horizon", type=int, default=10, help="mhe: horizon N (default 10)")
