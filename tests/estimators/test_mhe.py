@@ -10,6 +10,7 @@ from scipy.optimize import least_squares
 
 import jaxobs
 from jaxobs import JaxobsError
+from jaxobs._fastpath.compile_options import ELEMENTAL_EMITTERS, cpu_jit
 from jaxobs.estimators import base
 from jaxobs.estimators.mhe import (
     MHEConfig,
@@ -73,7 +74,7 @@ def _scipy_window_cost(config, window, z0):
 def _window_sequence(cfg, system, y, u):
     """Run the MHE over (y (M, p), u (M, s)): each sample's window, warm start, optimum, info."""
 
-    @jax.jit
+    @functools.partial(cpu_jit, options=ELEMENTAL_EMITTERS)  # as the package compiles the MHE
     def scan(y, u):
         def body(st, inp):
             window, z_warm, _ = next_window(cfg, system, st, *inp)
@@ -190,8 +191,7 @@ def test_gradient_wrt_log_weights_matches_finite_differences(arrival):
     idx = mhe_sample_indices(tr.t, 0.05)
     x_true, y, u = tr.x[0, idx], tr.y[0, idx], tr.u[idx]
 
-    @jax.jit
-    def loss(logw):
+    def loss_fn(logw):
         cfg = MHEConfig.from_log_weights(logw[0], logw[1], logw[2], logw[3], mhe_dt=0.05,
                                          horizon=3, tol=1e-12, max_iters=50, arrival=arrival)
 
@@ -202,8 +202,9 @@ def test_gradient_wrt_log_weights_matches_finite_differences(arrival):
         x_hat = jax.lax.scan(body, mhe_init(cfg, sc.system, jnp.zeros(4)), (y, u))[1]
         return jnp.sum((x_hat - x_true) ** 2)
 
+    loss = cpu_jit(loss_fn, ELEMENTAL_EMITTERS)  # compiled as the package compiles the MHE
     logw = jnp.log(jnp.array([100.0, 200.0, 1.0, 1.0]))
-    g = jax.grad(loss)(logw)
+    g = cpu_jit(jax.grad(loss_fn), ELEMENTAL_EMITTERS)(logw)
     fd = central_differences(loss, logw)
     if arrival == "ekf":  # the arrival weight is unused there
         assert float(g[0]) == 0.0 and abs(fd[0]) < 1e-8
@@ -314,15 +315,15 @@ def test_implicit_gradient_for_every_solver(moving_window, solver):
     model = Model(discretise(sc.system, cfg.mhe_dt, cfg.discretisation), np.asarray(sc.system.C))
     spec = SolverSpec(solver, 2000, 1e-13, 0.0, 0.0)
 
-    @jax.jit
-    def x_star(p):  # (log process scale, log measurement scale, prior mean shift, y shift)
+    def x_star_fn(p):  # (log process scale, log measurement scale, prior mean shift, y shift)
         d = window._replace(process_weight=window.process_weight * jnp.exp(p[0]),
                             measurement_weight=window.measurement_weight * jnp.exp(p[1]),
                             x_bar=window.x_bar + p[2], y=window.y.at[-1, 0].add(p[3]))
         return solve_window(model, spec, z_warm, d)[0][-1]
 
+    x_star = cpu_jit(x_star_fn, ELEMENTAL_EMITTERS)  # compiled as the package compiles the MHE
     p0 = jnp.zeros(4)
-    jac = np.asarray(jax.jit(jax.jacfwd(x_star))(p0))
+    jac = np.asarray(cpu_jit(jax.jacfwd(x_star_fn), ELEMENTAL_EMITTERS)(p0))
     fd = central_differences(x_star, p0)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
     assert np.all(np.abs(fd).max(axis=0) > 1e-4)  # every parameter moves the estimate

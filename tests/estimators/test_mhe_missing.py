@@ -3,12 +3,15 @@ the window cost with the missing residual rows removed, the arrival EKF skips th
 and the implicit gradient stays right. (The batched runner on gapped y equals the per-seed
 ``make_mhe``: tests/commands/test_estimate.py::test_estimate_mhe_skips_missing_samples.)"""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
+from jaxobs._fastpath.compile_options import ELEMENTAL_EMITTERS, cpu_jit
 from jaxobs.estimators.mhe import (
     MHEConfig,
     discretise,
@@ -47,7 +50,7 @@ def _sequence(cfg, system, y, u, R=None, Q=None):
     sample)."""
     mask = ~np.isnan(y)
 
-    @jax.jit
+    @functools.partial(cpu_jit, options=ELEMENTAL_EMITTERS)  # as the package compiles the MHE
     def scan(y, u, mask):
         def body(st, inp):
             window, z_warm, arrival = next_window(cfg, system, st, *inp)
@@ -219,8 +222,7 @@ def test_implicit_gradient_with_gaps_matches_finite_differences(gapped, gauss_ne
     model = Model(discretise(sc.system, 0.05), np.asarray(sc.system.C))
     spec = SolverSpec("gauss-newton", 200, 1e-13, 0.0, 0.0)
 
-    @jax.jit
-    def x_star(p):
+    def x_star_fn(p):
         d = window._replace(process_weight=window.process_weight * jnp.exp(p[0]),
                             measurement_weight=node_measurement_weights(WV * jnp.exp(p[1]),
                                                                         present),
@@ -229,8 +231,9 @@ def test_implicit_gradient_with_gaps_matches_finite_differences(gapped, gauss_ne
 
     np.testing.assert_allclose(window.measurement_weight,
                                node_measurement_weights(jnp.asarray(WV), present), atol=1e-12)
+    x_star = cpu_jit(x_star_fn, ELEMENTAL_EMITTERS)  # compiled as the package compiles the MHE
     p0 = jnp.zeros(4)
-    jac = np.asarray(jax.jit(jax.jacfwd(x_star))(p0))
+    jac = np.asarray(cpu_jit(jax.jacfwd(x_star_fn), ELEMENTAL_EMITTERS)(p0))
     fd = central_differences(x_star, p0)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
     assert np.all(np.abs(fd[:, [0, 1, 3]]).max(axis=0) > 1e-4)  # they move the estimate
