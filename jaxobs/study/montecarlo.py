@@ -652,9 +652,9 @@ def montecarlo(
     with noise maps "separate" (process and measurement noise apart, the paper's EKF section)
     for every estimator unless given. Seeds are simulated, estimated and reduced to per-seed errors
     ``chunk`` at a time (``seed_errors``: memory bounded by the chunk, whatever the seed count;
-    the numbers do not depend on it; default ``default_chunk``: 500 seeds per local device for a
-    fused run, 500 otherwise). Returns {estimator, seeds, dt, t_final, noise, noise_maps,
-    generator, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
+    the numbers depend on it only to rounding; default ``default_chunk``: 500 seeds per local
+    device for a fused run, 500 otherwise). Returns {estimator, seeds, dt, t_final, noise,
+    noise_maps, generator, windows {label: {mean, std, median (n,), ...}}, diverged, diverged_seeds,
     wall_seconds, ns_per_seed_step (estimator time only, compilation excluded; for a fused run,
     ``fuse`` and ``fusable``, the one pass of truth, estimator and errors: "pass_seconds", with
     estimator_seconds None), ...}; with
