@@ -28,6 +28,7 @@ estimator for diagnostics keys (computed only when asked, for a ``KalmanFilter``
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -37,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from jaxobs._fastpath.compile_options import cpu_jit
 from jaxobs._validation import JaxobsError
 
 
@@ -77,6 +79,9 @@ class Estimator(eqx.Module):
         name: a label ("ekf", "nlpv", ...).
         dt: the sample time the step is built for (None: not checked against ``t``).
         accepts: the per-sample extras its step reads (of "mask", "R", "Q"; module docstring).
+        compile_options: XLA options, as (name, value) pairs, that ``run`` and ``run_batched``
+            compile its programs with on the CPU backend (``_fastpath.compile_options``; the
+            MHE's: ``ELEMENTAL_EMITTERS``, half the compile time); () none.
     """
 
     init: Callable = eqx.field(static=True)
@@ -87,6 +92,7 @@ class Estimator(eqx.Module):
     name: str = eqx.field(static=True, default="estimator")
     dt: float | None = eqx.field(static=True, default=None)
     accepts: tuple[str, ...] = eqx.field(static=True, default=())
+    compile_options: tuple[tuple[str, Any], ...] = eqx.field(static=True, default=())
 
 
 #: the per-sample extras a step may read (``Observation`` fields)
@@ -220,14 +226,36 @@ def pick(diagnostics, keys, name: str):
     return {k: diagnostics[k] for k in keys}
 
 
-@eqx.filter_jit
-def _run(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None, keys=None):
+def _scan_run(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None, keys=None):
     def body(state, obs):
         state, out = estimator.step(state, obs)
         return state, StepOutput(out.x_hat, pick(out.diagnostics, keys, estimator.name))
 
     _, out = jax.lax.scan(body, estimator.init(x0_hat), Observation(t, y, u, mask, R, Q))
     return EstimateResult(out.x_hat, out.diagnostics)
+
+
+_run = eqx.filter_jit(_scan_run)
+
+
+@functools.cache
+def _jit_with_options(fun: Callable, options: tuple[tuple[str, Any], ...]) -> Callable:
+    """``eqx.filter_jit(fun)`` whose programs compile with ``options`` on the CPU backend
+    (``cpu_jit``): the array leaves of the arguments traced, everything else static."""
+    jitted = cpu_jit(lambda dynamic, static: fun(*eqx.combine(dynamic, static)), dict(options),
+                     static_argnums=1)
+
+    def call(*args):
+        return jitted(*eqx.partition(args, eqx.is_array))
+
+    return call
+
+
+def _compiled(fun: Callable, jitted: Callable, estimator) -> Callable:
+    """``fun`` jitted for ``estimator``: ``jitted`` (its ``eqx.filter_jit``), or compiled with
+    the estimator's ``compile_options`` where it has some."""
+    options = tuple(getattr(estimator, "compile_options", ()))
+    return _jit_with_options(fun, options) if options else jitted
 
 
 def run(
@@ -250,14 +278,16 @@ def run(
     y, u, t = check_measurements(estimator, y, u, t, batched=False)
     x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
     y, mask, R, Q = extras_for(estimator, y, t.shape[0], R=R, Q=Q)
-    return _run(estimator, x0, y, u, t, mask, R, Q, keys)
+    return _compiled(_scan_run, _run, estimator)(estimator, x0, y, u, t, mask, R, Q, keys)
 
 
-@eqx.filter_jit
-def _run_batched(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None, keys=None):
+def _vmap_run(estimator: Estimator, x0_hat, y, u, t, mask=None, R=None, Q=None, keys=None):
     if mask is None:
         return jax.vmap(lambda yy: _run(estimator, x0_hat, yy, u, t, None, R, Q, keys))(y)
     return jax.vmap(lambda yy, mm: _run(estimator, x0_hat, yy, u, t, mm, R, Q, keys))(y, mask)
+
+
+_run_batched = eqx.filter_jit(_vmap_run)
 
 
 def run_batched(
@@ -277,4 +307,5 @@ def run_batched(
     y, u, t = check_measurements(estimator, y, u, t, batched=True)
     x0 = check_x0(estimator, np.zeros(estimator.n_states) if x0_hat is None else x0_hat)
     y, mask, R, Q = extras_for(estimator, y, t.shape[0], R=R, Q=Q)
-    return _run_batched(estimator, x0, y, u, t, mask, R, Q, keys)
+    return _compiled(_vmap_run, _run_batched, estimator)(estimator, x0, y, u, t, mask, R, Q,
+                                                         keys)

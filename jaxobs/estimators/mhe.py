@@ -644,7 +644,8 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
         return _EstState(mhe, st.tick + 1, x_hat, obs.u), StepOutput(x_hat, diag)
 
     return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe",
-                     dt=float(meas_dt), accepts=("mask", "R", "Q"))
+                     dt=float(meas_dt), accepts=("mask", "R", "Q"),
+                     compile_options=tuple(ELEMENTAL_EMITTERS.items()))
 
 
 # ---------------------------------------------------------------------------------------------
