@@ -4,6 +4,7 @@ estimators with array leaves, traced parameters (grad) and MHE keep working."""
 
 import equinox as eqx
 import jax
+import jax.monitoring
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -49,10 +50,16 @@ def test_options_reach_the_compile_and_change_no_number():
         np.testing.assert_allclose(got.x_hat, want.x_hat, rtol=1e-15)
         np.testing.assert_allclose(got.diagnostics["square"], want.diagnostics["square"],
                                    rtol=1e-15)
-    # new parameter values: the same compiled program, other numbers
+    # new parameter values: the same compiled program (no compile), other numbers
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration")
+        else None)
     other = Smoother(jnp.array(0.25), plain.b, compile_options=with_opts.compile_options)
-    np.testing.assert_allclose(base.run(other, y[0], t).x_hat,
-                               base.run(Smoother(other.a, other.b), y[0], t).x_hat, rtol=1e-15)
+    got = base.run(other, y[0], t).x_hat
+    assert compiles == []
+    np.testing.assert_allclose(got, base.run(Smoother(other.a, other.b), y[0], t).x_hat,
+                               rtol=1e-15)
     misspelt = Smoother(plain.a, plain.b, compile_options=(("xla_cpu_no_such_option", True),))
     with pytest.raises(Exception, match="xla_cpu_no_such_option"):
         base.run(misspelt, y[0], t)
