@@ -52,6 +52,31 @@ plan rests on:
    median (11 pairs, load 2.4): the float64 rows' smaller writes are worth more than the
    kernels saved.
 
+8. Tried on the NLPV observer and lost (1000 seeds x 2001 steps, process CPU, interleaved A/B
+   in one process against this plan; branch ``nlpv4-step-check-experiment``):
+   - one range check per step instead of one per level (``trig``: the polynomials in every
+     level, all sin/cos arguments checked after the last level, the whole step again with
+     libm's sin and cos if one fails): 1% / 2% less by the median / minimum (25 pairs, load
+     2.3), against 5% / 7% less with no check at all in the same run: re-evaluating the 19
+     arguments from the stacks costs most of what the per-level checks do, for a second copy
+     of the step in the program (first call 3.7 -> 4.7 s). With a flag row appended to each
+     level's first part, checked after the last level: 12% / 15% more. A slice of the
+     check's ``_unpartitioned`` buffer (rows 0..k-1 read before the reduction) fused into the
+     write, which is then no longer in place and was split over threads (fact 3): Eigen's
+     ``GlobalSteal`` took 10-13% of the samples and the step 36-44% more; read the whole
+     buffer (its extra row is zero) instead.
+   - a barrier's float64 rows two by two as the parts of complex128 rows (the model's shared
+     subexpressions, a division among them, computed once per pair): 17% / 8% more (7 pairs,
+     load 4.5); each reader loads a part of a complex row by scalar loads and shuffles, and
+     the numbers moved by up to 6e-13 (FMA contraction differs across the new boundaries).
+   - the whole step inside one more ``materialize`` (no sequence of more than 8 thunks left
+     that is not a chain, which XLA:CPU's executor runs on its threads): 1% less by the
+     median and the minimum (30 pairs, load 4.8), inside the noise here.
+   - the compile options ``xla_cpu_enable_concurrency_optimized_scheduler`` false,
+     ``xla_cpu_scheduler_type`` CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED or
+     ``xla_cpu_multi_thread_eigen`` false: 2-8% more by the median, within 2.5% by the
+     minimum (5 runs each, load 4.4), the same numbers.
+
 On another backend or jax version these facts need measuring again (``benchmarks/ekf.py``).
 ``entries.barrier`` (``linalg.stage`` in a per-seed step) marks further stage boundaries.
 """

@@ -16,7 +16,8 @@ to ``lax.sin`` / ``lax.cos`` instead (one ``lax.cond`` per call), so a diverged 
 speed, never accuracy (the check, ``in_range``, cost about 8% of the NLPV observer's fast step
 as one boolean reduction over all rows: 146 against 134 ns per seed-step without it,
 in-process interleaved A/B, load 5-6; with the rows combined first its kernels' share of the
-step's samples under ``perf`` fell from 6.2% to about 3.5%).
+step's samples under ``perf`` fell from 6.2% to about 3.5%; one check per step instead of
+one per level gained 1-2%, inside the noise: ``fusion`` fact 8).
 ``fusion.staged`` computes every float64 sin and cos this way
 (``sincos_parts``: the rows of a level in parts by what is read of them).
 """
