@@ -72,6 +72,10 @@ plan rests on:
    - the whole step inside one more ``materialize`` (no sequence of more than 8 thunks left
      that is not a chain, which XLA:CPU's executor runs on its threads): 1% less by the
      median and the minimum (30 pairs, load 4.8), inside the noise here.
+   - each time block's y written in place into a buffer carried by the block scan (one
+     kernel on one thread per block instead of a transpose and a copy that XLA split over two
+     threads; switches between threads in ``perf``, 8 s: 257 -> 50): 3% more by the median, 1.5%
+     less by the minimum (60 pairs, load 3.7), wall clock the same.
    - the compile options ``xla_cpu_enable_concurrency_optimized_scheduler`` false,
      ``xla_cpu_scheduler_type`` CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED or
      ``xla_cpu_multi_thread_eigen`` false: 2-8% more by the median, within 2.5% by the
