@@ -29,6 +29,40 @@ def pytest_configure(config):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+# The longest modules, longest first (test seconds on this 2-core machine, `--durations=0`,
+# 2026-12-24): pytest-xdist hands out whole modules (--dist loadscope) in collection order
+# (--no-loadscope-reorder; by default it orders them by their number of tests, which put
+# test_reproduce, 4 tests and 210 s, to the last quarter of the run and left the other worker
+# idle for 50 s at the end). Modules not named here follow in collection order; the list only
+# orders the run, a stale entry costs balance, nothing else.
+SLOW_MODULES = (
+    "estimators/test_mhe.py",            # 330 s
+    "study/test_reproduce.py",           # 210 s (its quick study warms the compile cache of
+    "study/test_tuning.py",              # 140 s  test_example_paper_study, kept after it)
+    "estimators/test_mhe_missing.py",    # 70-200 s
+    "commands/test_estimate.py",         # 90 s
+    "estimators/test_peer_problems.py",  # 85 s
+    "study/test_montecarlo.py",          # 60 s
+    "test_simulate.py",                  # 60 s
+    "estimators/test_nlpv.py",           # 60 s
+    "estimators/test_seeds_last_of.py",  # 55 s
+    "estimators/test_any_model.py",      # 55 s
+    "test_distributed.py",               # 50 s
+    "test_examples.py",                  # 50 s
+    "study/test_interrupts.py",          # 50 s
+    "test_example_paper_study.py",       # 35-65 s
+    "estimators/test_likelihood.py",     # 40 s
+    "estimators/test_mhe_models.py",     # 30-85 s
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the modules of ``SLOW_MODULES`` first, in its order (stable: each module's tests
+    keep their order)."""
+    rank = {f"tests/{m}": i for i, m in enumerate(SLOW_MODULES)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
+
+
 # A user's own system module, as `jaxobs estimate --system` / `[system] factory` import it.
 USER_PENDULUM = '''
 import jax.numpy as jnp
