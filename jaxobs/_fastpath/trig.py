@@ -18,6 +18,11 @@ as one boolean reduction over all rows: 146 against 134 ns per seed-step without
 in-process interleaved A/B, load 5-6; with the rows combined first its kernels' share of the
 step's samples under ``perf`` fell from 6.2% to about 3.5%; one check per step instead of
 one per level gained 1-2%, inside the noise: ``fusion`` fact 8).
+The quadrant k mod 4 is read from the low bits of k + 1.5 * 2^52 and the signs flipped by an
+XOR of the sign bit (before: floor, four comparisons and two selections in floats): the same
+numbers bit for bit (400,000 arguments up to 1e5 in magnitude), the NLPV observer's fast step
+-2.8% / -4.6% by the median of 21 / 31 interleaved in-process pairs (1000 seeds x 2001 steps,
+process CPU, load 0.5-0.6), the EKF's -1%.
 ``fusion.staged`` computes every float64 sin and cos this way
 (``sincos_parts``: the rows of a level in parts by what is read of them).
 """
@@ -30,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 LIMIT = 1.0e5  # below 2^20 pi/2, where the three-part reduction stays exact
+_ROUNDING = 6755399441055744.0  # 1.5 * 2^52: k + _ROUNDING holds the integer k in its low bits
 
 _TWO_OVER_PI = 6.36619772367581382433e-01
 _PIO2 = (1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624871116645580e-21)
@@ -55,13 +61,19 @@ def _kernels(x):
     hz = 0.5 * z
     w = 1.0 - hz
     c = w + (((1.0 - w) - hz) + (z * z) * _horner(z, _C))
-    q = k - 4.0 * jnp.floor(0.25 * k)  # quadrant 0..3, in floats (AVX2 has no f64 -> i64)
-    odd = (q == 1.0) | (q == 3.0)
-    sin_x = jnp.where(odd, c, s)
-    cos_x = jnp.where(odd, s, c)
-    sin_x = jnp.where(q >= 2.0, -sin_x, sin_x)
-    cos_x = jnp.where((q == 1.0) | (q == 2.0), -cos_x, cos_x)
+    # the quadrant k mod 4 from the low bits of k + 1.5 * 2^52 (exact for |k| < 2^51; AVX2 has
+    # no f64 -> i64 conversion, a bitcast is free); the sign flips as an XOR of the sign bit
+    q = jax.lax.bitcast_convert_type(k + _ROUNDING, jnp.int64)
+    odd = (q & 1) == 1
+    sin_x = _flip(jnp.where(odd, c, s), (q & 2) << 62)
+    cos_x = _flip(jnp.where(odd, s, c), ((q + 1) & 2) << 62)
     return sin_x, cos_x
+
+
+def _flip(v, sign_bit):
+    """v (float64) with its sign bit XORed with ``sign_bit`` (int64: 0 or 1 << 63)."""
+    return jax.lax.bitcast_convert_type(
+        jax.lax.bitcast_convert_type(v, jnp.int64) ^ sign_bit, jnp.float64)
 
 
 def cis(x, finish=None):
