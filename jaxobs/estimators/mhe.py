@@ -85,6 +85,17 @@ SOLVER_NAMES = tuple(SOLVERS)
 ARRIVALS = ("fixed", "ekf")
 
 
+#: The XLA:CPU options every MHE program compiles with (``_fastpath.compile_options``: half
+#: the compile time of its thousands of small fusions, the same run time and estimates).
+COMPILE_OPTIONS = ELEMENTAL_EMITTERS
+
+
+def mhe_jit(fun, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled as the MHE's own programs are (``COMPILE_OPTIONS``
+    on the CPU backend): for a program around ``run_mhe_batched`` or ``mhe_step``."""
+    return cpu_jit(fun, COMPILE_OPTIONS, **jit_kwargs)
+
+
 class MHEConfig(eqx.Module):
     """MHE settings. Weights are array leaves (differentiable); the rest is static.
 
@@ -645,7 +656,7 @@ def make_mhe(system, config: MHEConfig, meas_dt: float, outputs=()) -> Estimator
 
     return Estimator(init, step, system.n_states, system.n_outputs, system.n_inputs, "mhe",
                      dt=float(meas_dt), accepts=("mask", "R", "Q"),
-                     compile_options=tuple(ELEMENTAL_EMITTERS.items()))
+                     compile_options=tuple(COMPILE_OPTIONS.items()))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -705,7 +716,7 @@ def _run_core(config: MHEConfig, system_box: _ByIdentity, y, u, x0, mask=None, R
     return EstimateResult(xs, diag)
 
 
-_run_core = cpu_jit(_run_core, ELEMENTAL_EMITTERS, static_argnames=("system_box",))
+_run_core = mhe_jit(_run_core, static_argnames=("system_box",))
 
 
 def run_mhe_batched(

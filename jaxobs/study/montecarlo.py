@@ -793,9 +793,9 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
                  mhe_dt: float | None = None, horizon: int | None = None,
                  weighting: str | None = None, x0_hat=None, P0=None, missing: bool = False,
                  **options):
-    from jaxobs._fastpath.compile_options import ELEMENTAL_EMITTERS, cpu_jit
     from jaxobs.estimators.mhe import (
         convergence_statistics,
+        mhe_jit,
         mhe_sample_indices,
         run_mhe_batched,
         solver_summary,
@@ -823,8 +823,8 @@ def _mhe_prepare(scenario, t, u, *, design=None, study=None, chunk=DEFAULT_CHUNK
     t_hat = t_np[mhe_sample_indices(t_np, config.mhe_dt)]
     u_arg = None if not _uses_input(u) else jnp.asarray(u)
     x0 = None if x0_hat is None else np.asarray(x0_hat, dtype=float)
-    run_jit = cpu_jit(lambda yy, mm: run_mhe_batched(config, scenario.system, yy, t_np, u_arg,
-                                                     x0, mask=mm), ELEMENTAL_EMITTERS)
+    run_jit = mhe_jit(lambda yy, mm: run_mhe_batched(config, scenario.system, yy, t_np, u_arg,
+                                                     x0, mask=mm))
     diags = []
     extra = {"mhe": {"weighting": weighting, "mhe_dt": config.mhe_dt, "horizon": config.horizon,
                      "solver": config.solver, "max_iters": config.max_iters, "tol": config.tol,

@@ -42,13 +42,13 @@ import numpy as np
 import optax
 from jaxtyping import Array
 
-from jaxobs._fastpath.compile_options import ELEMENTAL_EMITTERS, cpu_jit
 from jaxobs._validation import JaxobsError
 from jaxobs.estimators.mhe import (  # _ByIdentity: a static jit argument hashed by identity
     MHEConfig,
     _ByIdentity,
     check_config,
     convergence_statistics,
+    mhe_jit,
     mhe_sample_indices,
     run_mhe_batched,
 )
@@ -154,8 +154,7 @@ def _loss(log_w, config: MHEConfig, box: _ByIdentity, data: MHEData):
     return jnp.mean(jnp.sum(l2, axis=-1)), res.diagnostics
 
 
-_loss_value_and_grad = cpu_jit(jax.value_and_grad(_loss, has_aux=True), ELEMENTAL_EMITTERS,
-                               static_argnums=2)
+_loss_value_and_grad = mhe_jit(jax.value_and_grad(_loss, has_aux=True), static_argnums=2)
 
 
 def loss_and_grad(log_w: dict, config: MHEConfig, system, data: MHEData):

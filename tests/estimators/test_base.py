@@ -11,7 +11,7 @@ import pytest
 
 from jaxobs._fastpath.compile_options import ELEMENTAL_EMITTERS
 from jaxobs.estimators import base
-from jaxobs.estimators.mhe import MHEConfig, make_mhe
+from jaxobs.estimators.mhe import COMPILE_OPTIONS, MHEConfig, make_mhe
 from jaxobs.simulate import paper_scenario
 
 
@@ -52,11 +52,17 @@ def test_options_reach_the_compile_and_change_no_number():
                                    rtol=1e-15)
     # new parameter values: the same compiled program (no compile), other numbers
     compiles = []
-    jax.monitoring.register_event_duration_secs_listener(
-        lambda name, secs, **kw: compiles.append(name) if name.endswith("backend_compile_duration")
-        else None)
+
+    def count(name, secs, **kw):
+        if name.endswith("backend_compile_duration"):
+            compiles.append(name)
+
     other = Smoother(jnp.array(0.25), plain.b, compile_options=with_opts.compile_options)
-    got = base.run(other, y[0], t).x_hat
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        got = base.run(other, y[0], t).x_hat
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
     assert compiles == []
     np.testing.assert_allclose(got, base.run(Smoother(other.a, other.b), y[0], t).x_hat,
                                rtol=1e-15)
@@ -80,4 +86,4 @@ def test_gradient_through_an_estimator_with_options():
 def test_mhe_compiles_with_the_elemental_emitters():
     sc = paper_scenario(dt=0.01, t_final=0.1)
     est = make_mhe(sc.system, MHEConfig(mhe_dt=0.05, horizon=2), sc.dt)
-    assert dict(est.compile_options) == ELEMENTAL_EMITTERS
+    assert dict(est.compile_options) == COMPILE_OPTIONS == ELEMENTAL_EMITTERS

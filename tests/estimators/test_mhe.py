@@ -10,7 +10,6 @@ from scipy.optimize import least_squares
 
 import jaxobs
 from jaxobs import JaxobsError
-from jaxobs._fastpath.compile_options import ELEMENTAL_EMITTERS, cpu_jit
 from jaxobs.estimators import base
 from jaxobs.estimators.mhe import (
     MHEConfig,
@@ -19,6 +18,7 @@ from jaxobs.estimators.mhe import (
     discretise,
     make_mhe,
     mhe_init,
+    mhe_jit,
     mhe_sample_indices,
     mhe_step,
     next_window,
@@ -74,7 +74,7 @@ def _scipy_window_cost(config, window, z0):
 def _window_sequence(cfg, system, y, u):
     """Run the MHE over (y (M, p), u (M, s)): each sample's window, warm start, optimum, info."""
 
-    @functools.partial(cpu_jit, options=ELEMENTAL_EMITTERS)  # as the package compiles the MHE
+    @mhe_jit  # as the package compiles the MHE
     def scan(y, u):
         def body(st, inp):
             window, z_warm, _ = next_window(cfg, system, st, *inp)
@@ -202,9 +202,9 @@ def test_gradient_wrt_log_weights_matches_finite_differences(arrival):
         x_hat = jax.lax.scan(body, mhe_init(cfg, sc.system, jnp.zeros(4)), (y, u))[1]
         return jnp.sum((x_hat - x_true) ** 2)
 
-    loss = cpu_jit(loss_fn, ELEMENTAL_EMITTERS)  # compiled as the package compiles the MHE
+    loss = mhe_jit(loss_fn)  # compiled as the package compiles the MHE
     logw = jnp.log(jnp.array([100.0, 200.0, 1.0, 1.0]))
-    g = cpu_jit(jax.grad(loss_fn), ELEMENTAL_EMITTERS)(logw)
+    g = mhe_jit(jax.grad(loss_fn))(logw)
     fd = central_differences(loss, logw)
     if arrival == "ekf":  # the arrival weight is unused there
         assert float(g[0]) == 0.0 and abs(fd[0]) < 1e-8
@@ -321,9 +321,9 @@ def test_implicit_gradient_for_every_solver(moving_window, solver):
                             x_bar=window.x_bar + p[2], y=window.y.at[-1, 0].add(p[3]))
         return solve_window(model, spec, z_warm, d)[0][-1]
 
-    x_star = cpu_jit(x_star_fn, ELEMENTAL_EMITTERS)  # compiled as the package compiles the MHE
+    x_star = mhe_jit(x_star_fn)  # compiled as the package compiles the MHE
     p0 = jnp.zeros(4)
-    jac = np.asarray(cpu_jit(jax.jacfwd(x_star_fn), ELEMENTAL_EMITTERS)(p0))
+    jac = np.asarray(mhe_jit(jax.jacfwd(x_star_fn))(p0))
     fd = central_differences(x_star, p0)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
     assert np.all(np.abs(fd).max(axis=0) > 1e-4)  # every parameter moves the estimate

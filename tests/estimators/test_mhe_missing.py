@@ -3,7 +3,6 @@ the window cost with the missing residual rows removed, the arrival EKF skips th
 and the implicit gradient stays right. (The batched runner on gapped y equals the per-seed
 ``make_mhe``: tests/commands/test_estimate.py::test_estimate_mhe_skips_missing_samples.)"""
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -11,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from jaxobs._fastpath.compile_options import ELEMENTAL_EMITTERS, cpu_jit
 from jaxobs.estimators.mhe import (
     MHEConfig,
     discretise,
     mhe_init,
+    mhe_jit,
     mhe_sample_indices,
     mhe_step,
     next_window,
@@ -50,7 +49,7 @@ def _sequence(cfg, system, y, u, R=None, Q=None):
     sample)."""
     mask = ~np.isnan(y)
 
-    @functools.partial(cpu_jit, options=ELEMENTAL_EMITTERS)  # as the package compiles the MHE
+    @mhe_jit  # as the package compiles the MHE
     def scan(y, u, mask):
         def body(st, inp):
             window, z_warm, arrival = next_window(cfg, system, st, *inp)
@@ -231,9 +230,9 @@ def test_implicit_gradient_with_gaps_matches_finite_differences(gapped, gauss_ne
 
     np.testing.assert_allclose(window.measurement_weight,
                                node_measurement_weights(jnp.asarray(WV), present), atol=1e-12)
-    x_star = cpu_jit(x_star_fn, ELEMENTAL_EMITTERS)  # compiled as the package compiles the MHE
+    x_star = mhe_jit(x_star_fn)  # compiled as the package compiles the MHE
     p0 = jnp.zeros(4)
-    jac = np.asarray(cpu_jit(jax.jacfwd(x_star_fn), ELEMENTAL_EMITTERS)(p0))
+    jac = np.asarray(mhe_jit(jax.jacfwd(x_star_fn))(p0))
     fd = central_differences(x_star, p0)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-8)
     assert np.all(np.abs(fd[:, [0, 1, 3]]).max(axis=0) > 1e-4)  # they move the estimate
